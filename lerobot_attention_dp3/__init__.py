@@ -1,0 +1,26 @@
+"""Attention-DP3 and DP3 as a LeRobot policy plugin.
+
+Importing the package registers the ``attention_dp3`` and ``dp3`` policy types and the preprocessor
+step with LeRobot (the LeRobot CLIs import it through the ``lerobot_policy_attention_dp3`` module).
+"""
+
+from .calibration import CameraCalibration, CalibrationError
+from .configuration_attention_dp3 import AttentionDP3Config, DP3Config
+from .modeling_attention_dp3 import AttentionDP3Policy, DP3Policy
+from .processor_attention_dp3 import (
+    AttentionDP3ObservationProcessorStep,
+    make_attention_dp3_pre_post_processors,
+    make_dp3_pre_post_processors,
+)
+
+__all__ = [
+    "AttentionDP3Config",
+    "AttentionDP3ObservationProcessorStep",
+    "AttentionDP3Policy",
+    "CalibrationError",
+    "CameraCalibration",
+    "DP3Config",
+    "DP3Policy",
+    "make_attention_dp3_pre_post_processors",
+    "make_dp3_pre_post_processors",
+]

@@ -1,0 +1,308 @@
+"""Configurations of the ``attention_dp3`` and ``dp3`` policies.
+
+Defaults reproduce DP3 (Ze et al., 2024) exactly; ``attention_dp3`` adds the tri-field attention branch of
+Attention-DP3 (paper sections 3.3-3.4). Every field can be set from the LeRobot CLI, e.g.
+``--policy.type=attention_dp3 --policy.calibration_file=cam.json --policy.workspace_min=[0,-0.3,0]``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import draccus
+from huggingface_hub.constants import CONFIG_NAME
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from .calibration import CameraCalibration
+
+logger = logging.getLogger(__name__)
+
+OBS_POINT_CLOUD = "observation.point_cloud"
+OBS_ATTENTION_FIELDS = "observation.attention_fields"
+
+FIELD_CHANNELS = {"T": 0, "I": 1, "B": 2}
+FUSIONS = ("late", "shared", "early")
+FIELD_ENCODERS = ("scalar", "geometric")
+UNET_PRESETS = {
+    "dp3": (512, 1024, 2048),
+    "simple": (128, 256, 384),
+    "small": (64, 128, 256),
+    "tiny": (16, 32, 64),
+}
+
+
+@PreTrainedConfig.register_subclass("attention_dp3")
+@dataclass
+class AttentionDP3Config(PreTrainedConfig):
+    """Attention-DP3: DP3 conditioned on ``[z_pc, z_state, z_attn]``.
+
+    Observation / geometry:
+        camera: LeRobot camera name; keys ``observation.images.<camera>``, ``..._depth``, ``..._mask``.
+        calibration_file: calibration JSON (see ``calibration/README.md``). Read when given; its content
+            is stored in ``calibration`` so a checkpoint needs no side file.
+        workspace_min, workspace_max: crop box, robot base frame, metres.
+        num_points: points per cloud after farthest point sampling (DP3: 512 in sim, 1024 real).
+        max_depth_m: depth readings beyond this range are invalid.
+        dataset_depth_unit: unit of float depth from a dataset (LeRobot's ``depth_output_unit``).
+        max_fps_input_points: the cropped cloud is thinned to at most this many evenly spaced points
+            before exact FPS (bounds the cost at 640x480; 0 or less disables thinning).
+        target_points: our extension, off by default: share of ``num_points`` reserved for FPS inside
+            the lifted target mask (in clutter only ~1 % of FPS samples land on a small target).
+        point_cloud_cache_frames: CPU cache of preprocessed frames (repeated epochs pay once).
+
+    Attention branch (ignored by ``dp3``):
+        fields: subset of ``T`` (targetness), ``I`` (intra-target saliency), ``B`` (backgroundness).
+        fusion: ``late`` (one encoder per field, fused by an MLP: the paper's design), ``shared`` (one
+            encoder on the stacked fields) or ``early`` (fields concatenated to xyz at the point encoder).
+        field_encoder: ``scalar`` (the paper: each encoder sees only field values) or ``geometric``
+            (our extension: each encoder sees the normalised xyz with the field value).
+
+    Model (DP3): PointNet encoder (LayerNorm, 64-d), state MLP (64-d), FiLM conditional U-Net 1D,
+    DDIM with x0 (``sample``) prediction. ``unet_preset`` picks ``down_dims`` by name.
+    """
+
+    # Inputs / outputs
+    n_obs_steps: int = 2
+    horizon: int = 16
+    n_action_steps: int = 8
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+
+    # Camera and point cloud
+    camera: str = "front"
+    calibration_file: str | None = None
+    calibration: dict[str, Any] | None = None
+    workspace_min: list[float] = field(default_factory=lambda: [0.0, -0.35, 0.005])
+    workspace_max: list[float] = field(default_factory=lambda: [0.45, 0.35, 0.4])
+    num_points: int = 1024
+    max_depth_m: float = 3.0
+    dataset_depth_unit: str = "mm"
+    max_fps_input_points: int = 16384
+    target_points: float = 0.0
+    point_cloud_cache_frames: int = 20000
+
+    # Attention branch
+    fields: list[str] = field(default_factory=lambda: ["T", "I", "B"])
+    fusion: str = "late"
+    field_encoder: str = "scalar"
+    field_hidden_dims: list[int] = field(default_factory=lambda: [128, 256])
+    field_feature_dim: int = 64
+
+    # Encoders (DP3)
+    pointnet_hidden_dims: list[int] = field(default_factory=lambda: [64, 128, 256])
+    encoder_output_dim: int = 64
+    state_hidden_dim: int = 64
+    state_output_dim: int = 64
+
+    # Conditional U-Net (read by LeRobot's DiffusionConditionalUnet1d)
+    unet_preset: str | None = None
+    down_dims: tuple[int, ...] = (512, 1024, 2048)
+    kernel_size: int = 5
+    n_groups: int = 8
+    diffusion_step_embed_dim: int = 128
+    use_film_scale_modulation: bool = True
+    gradient_checkpointing: bool = False
+
+    # Noise scheduler (DDIM, as DP3)
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 10
+    beta_schedule: str = "squaredcos_cap_v2"
+    beta_start: float = 0.0001
+    beta_end: float = 0.02
+    prediction_type: str = "sample"
+    clip_sample: bool = True
+    clip_sample_range: float = 1.0
+
+    # Inference precision: "float32" or "bfloat16" (halves the weight traffic that bounds CPU latency)
+    inference_dtype: str = "float32"
+
+    # Training (DP3)
+    optimizer_lr: float = 1e-4
+    optimizer_betas: tuple[float, float] = (0.95, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 1e-6
+    optimizer_grad_clip_norm: float = 10.0
+    scheduler_name: str = "cosine"
+    scheduler_warmup_steps: int = 500
+    use_ema: bool = True
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.unet_preset is not None:
+            if self.unet_preset not in UNET_PRESETS:
+                raise ValueError(f"unet_preset={self.unet_preset!r}: choose one of {sorted(UNET_PRESETS)}.")
+            self.down_dims = UNET_PRESETS[self.unet_preset]
+        self.down_dims = tuple(self.down_dims)
+        self._load_calibration()
+        self._validate()
+
+    @property
+    def uses_attention(self) -> bool:
+        return True
+
+    def _load_calibration(self) -> None:
+        # This runs again on every from_pretrained: a checkpoint carries the calibration content and
+        # saves no path (see _save_pretrained), so it loads on machines that never had the file.
+        if self.calibration_file:
+            if Path(self.calibration_file).is_file() or self.calibration is None:
+                self.calibration = CameraCalibration.load(self.calibration_file).to_dict()
+            else:
+                logger.warning(
+                    "calibration_file %s not found; using the calibration stored in the config.",
+                    self.calibration_file,
+                )
+        if self.calibration is not None:
+            calib = CameraCalibration.from_dict(self.calibration, source="in the policy config")
+            if calib.camera != self.camera:
+                raise ValueError(
+                    f"The calibration is for camera '{calib.camera}' but --policy.camera is '{self.camera}'. "
+                    "Pass the calibration of that camera or set --policy.camera to match."
+                )
+
+    def _validate(self) -> None:
+        if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
+            raise ValueError(
+                f"n_action_steps={self.n_action_steps} must be <= horizon - n_obs_steps + 1 "
+                f"= {self.horizon - self.n_obs_steps + 1}."
+            )
+        if self.horizon % (2 ** (len(self.down_dims) - 1)) != 0:
+            raise ValueError(
+                f"horizon={self.horizon} must be divisible by 2^(len(down_dims)-1) = "
+                f"{2 ** (len(self.down_dims) - 1)} (the U-Net downsamples it)."
+            )
+        if len(self.workspace_min) != 3 or len(self.workspace_max) != 3:
+            raise ValueError("workspace_min and workspace_max take 3 floats each (x, y, z in metres), e.g. [0,-0.3,0].")
+        if any(lo >= hi for lo, hi in zip(self.workspace_min, self.workspace_max, strict=True)):
+            raise ValueError(
+                f"workspace_min {self.workspace_min} must be below workspace_max {self.workspace_max} on every axis."
+            )
+        if self.num_points < 1:
+            raise ValueError(f"num_points={self.num_points} must be positive.")
+        if not 0.0 <= self.target_points < 1.0:
+            raise ValueError(f"target_points={self.target_points} is a share of num_points in [0, 1).")
+        if self.dataset_depth_unit not in ("mm", "m"):
+            raise ValueError(f"dataset_depth_unit={self.dataset_depth_unit!r}: use 'mm' or 'm'.")
+        if self.prediction_type not in ("sample", "epsilon"):
+            raise ValueError(f"prediction_type={self.prediction_type!r}: use 'sample' (DP3) or 'epsilon'.")
+        if self.inference_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"inference_dtype={self.inference_dtype!r}: use 'float32' or 'bfloat16'.")
+        if self.num_inference_steps > self.num_train_timesteps:
+            raise ValueError("num_inference_steps cannot exceed num_train_timesteps.")
+        if self.uses_attention:
+            unknown = [f for f in self.fields if f not in FIELD_CHANNELS]
+            if unknown or not self.fields or len(set(self.fields)) != len(self.fields):
+                raise ValueError(
+                    f"fields={self.fields}: give a non-empty subset of T, I, B without repeats, e.g. [T,I,B]."
+                )
+            if self.fusion not in FUSIONS:
+                raise ValueError(f"fusion={self.fusion!r}: choose one of {FUSIONS}.")
+            if self.field_encoder not in FIELD_ENCODERS:
+                raise ValueError(f"field_encoder={self.field_encoder!r}: choose one of {FIELD_ENCODERS}.")
+            if self.fusion == "early" and self.field_encoder != "scalar":
+                raise ValueError("field_encoder='geometric' needs fusion 'late' or 'shared' (early has no field encoder).")
+
+    @property
+    def depth_key(self) -> str:
+        return f"observation.images.{self.camera}_depth"
+
+    @property
+    def mask_key(self) -> str:
+        return f"observation.images.{self.camera}_mask"
+
+    @property
+    def rgb_key(self) -> str:
+        return f"observation.images.{self.camera}"
+
+    def validate_features(self) -> None:
+        """Check the dataset / environment features against what the policy needs."""
+        features = self.input_features or {}
+        if self.output_features is None or ACTION not in self.output_features:
+            raise ValueError(f"The policy needs an '{ACTION}' output feature; the dataset has none.")
+        if OBS_STATE not in features:
+            raise ValueError(f"The policy needs '{OBS_STATE}' (robot joint state); the dataset has none.")
+        needed = [self.depth_key] + ([self.mask_key] if self.uses_attention else [])
+        for key in needed:
+            if key not in features:
+                hint = (
+                    "Annotate masks with `python -m lerobot_attention_dp3.annotate` or train --policy.type=dp3."
+                    if key == self.mask_key
+                    else "Record the camera with use_depth=true, or set --policy.camera."
+                )
+                raise ValueError(f"The policy needs '{key}' but the dataset has {sorted(features)}. {hint}")
+        if self.calibration is None:
+            raise ValueError(
+                "No camera calibration: pass --policy.calibration_file=<calibration JSON> (see calibration/README.md)."
+            )
+        calib = CameraCalibration.from_dict(self.calibration, source="in the policy config")
+        for key, stream in [(self.depth_key, calib.depth)] + (
+            [(self.mask_key, calib.color)] if self.uses_attention else []
+        ):
+            shape = tuple(features[key].shape)
+            if shape[-2:] != (stream.height, stream.width):
+                raise ValueError(
+                    f"'{key}' is {shape[-1]}x{shape[-2]} but the calibration says {stream.width}x{stream.height}. "
+                    "Use the calibration of the camera mode the dataset was recorded with."
+                )
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_obs_steps, 1))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_obs_steps, 1 - self.n_obs_steps + self.horizon))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> DiffuserSchedulerConfig:
+        return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
+
+    def _save_pretrained(self, save_directory: Path) -> None:
+        # Save the calibration's content, not the path of a file on the training machine.
+        saved = replace(self, calibration_file=None) if self.calibration_file else self
+        with open(save_directory / CONFIG_NAME, "w") as f:
+            json.dump(draccus.encode(saved, PreTrainedConfig), f, indent=4)
+
+
+@PreTrainedConfig.register_subclass("dp3")
+@dataclass
+class DP3Config(AttentionDP3Config):
+    """Plain DP3 (Ze et al., 2024): the Attention-DP3 model without the attention branch or mask input."""
+
+    fields: list[str] = field(default_factory=list)
+
+    @property
+    def uses_attention(self) -> bool:
+        return False
+
+    def _validate(self) -> None:
+        if self.fields:
+            raise ValueError(
+                f"dp3 has no attention branch but fields={self.fields}; use --policy.type=attention_dp3."
+            )
+        super()._validate()
+

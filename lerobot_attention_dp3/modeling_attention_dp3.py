@@ -1,0 +1,394 @@
+"""Attention-DP3 and DP3 policies.
+
+``AttentionDP3Policy`` (a thin LeRobot policy: queues, ``select_action``, ``forward``, EMA) sits over
+``AttentionDP3Model`` (an ``nn.Module``: global conditioning, ``conditional_sample``, ``compute_loss``)
+built from DP3's components:
+
+- ``PointNetEncoder``: per-point ``Linear-LayerNorm-ReLU`` x3, max-pool, ``Linear-LayerNorm`` (DP3).
+- ``StateEncoder``: ``Linear-ReLU-Linear`` (DP3).
+- ``TriFieldEncoder``: the attention branch (paper 3.3): one PointNet-style encoder per field, fused by
+  a linear layer into ``z_attn``; or one shared encoder; or nothing (``early`` fusion / ``dp3``).
+- LeRobot's ``DiffusionConditionalUnet1d`` (FiLM conditional U-Net 1D) and diffusers' DDIM scheduler.
+
+The U-Net is conditioned on ``c = [z_pc, z_state, z_attn]`` for each of the ``n_obs_steps`` frames.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from collections import deque
+
+import torch
+from diffusers.schedulers.scheduling_ddim import DDIMScheduler
+from diffusers.training_utils import EMAModel
+from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUnet1d
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.utils import populate_queues
+from lerobot.utils.constants import ACTION, OBS_STATE
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+
+from .configuration_attention_dp3 import (
+    FIELD_CHANNELS,
+    OBS_ATTENTION_FIELDS,
+    OBS_POINT_CLOUD,
+    AttentionDP3Config,
+    DP3Config,
+)
+
+logger = logging.getLogger(__name__)
+
+
+class CheckpointMismatchError(RuntimeError):
+    """A checkpoint's weights do not match the policy built from its config."""
+
+
+class PointNetEncoder(nn.Module):
+    """DP3's point encoder: shared per-point MLP with LayerNorm, max-pool over points, projection.
+
+    ``(B, N, C) -> (B, out_dim)``; with DP3's defaults ``C=3`` (normalised xyz), hidden (64, 128, 256),
+    out 64 (about 59 k parameters).
+    """
+
+    def __init__(self, in_channels: int, hidden_dims: list[int], out_dim: int):
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = in_channels
+        for hidden in hidden_dims:
+            layers += [nn.Linear(width, hidden), nn.LayerNorm(hidden), nn.ReLU()]
+            width = hidden
+        self.mlp = nn.Sequential(*layers)
+        self.head = nn.Sequential(nn.Linear(width, out_dim), nn.LayerNorm(out_dim))
+
+    def forward(self, points: Tensor) -> Tensor:
+        return self.head(self.mlp(points).max(dim=-2).values)
+
+
+class StateEncoder(nn.Module):
+    """DP3's state MLP ``Linear(S, 64)-ReLU-Linear(64, 64)``: ``(B, S) -> (B, out_dim)``."""
+
+    def __init__(self, state_dim: int, hidden_dim: int, out_dim: int):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(state_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, out_dim))
+
+    def forward(self, state: Tensor) -> Tensor:
+        return self.mlp(state)
+
+
+class TriFieldEncoder(nn.Module):
+    """The attention branch: per-point fields ``(B, N, k)`` (+ xyz ``(B, N, 3)``) -> ``z_attn (B, out_dim)``.
+
+    ``late`` fusion (the paper's best): one :class:`PointNetEncoder` per field, their outputs
+    concatenated and fused by ``Linear(k * d, out_dim)``. ``shared``: one encoder over the k stacked
+    fields. With ``geometric=True`` (our extension) every encoder also sees the normalised xyz, so a
+    pooled feature can say *where* the target is, not only whether it is visible.
+    """
+
+    def __init__(self, num_fields: int, fusion: str, geometric: bool, hidden_dims: list[int], out_dim: int):
+        super().__init__()
+        self.fusion = fusion
+        self.geometric = geometric
+        xyz = 3 if geometric else 0
+        if fusion == "late":
+            self.encoders = nn.ModuleList(
+                PointNetEncoder(1 + xyz, hidden_dims, out_dim) for _ in range(num_fields)
+            )
+            self.fuse = nn.Linear(num_fields * out_dim, out_dim)
+        else:
+            self.encoders = nn.ModuleList([PointNetEncoder(num_fields + xyz, hidden_dims, out_dim)])
+            self.fuse = nn.Identity()
+
+    def forward(self, fields: Tensor, xyz: Tensor) -> Tensor:
+        if self.fusion == "late":
+            inputs = [fields[..., i : i + 1] for i in range(fields.shape[-1])]
+        else:
+            inputs = [fields]
+        if self.geometric:
+            inputs = [torch.cat([xyz, x], dim=-1) for x in inputs]
+        return self.fuse(torch.cat([enc(x) for enc, x in zip(self.encoders, inputs, strict=True)], dim=-1))
+
+
+class AttentionDP3Model(nn.Module):
+    """Observation encoders + conditional U-Net + DDIM: the whole denoising model.
+
+    Batch keys (after the preprocessor and the normalizer): ``observation.state`` ``(B, T, S)``
+    normalised to [-1, 1]; ``observation.point_cloud`` ``(B, T, N, 3)`` metres in the robot base frame
+    (normalised here by the workspace box to [-1, 1], as DP3 min-max normalises xyz);
+    ``observation.attention_fields`` ``(B, T, N, 3)``; in training ``action`` ``(B, horizon, A)``.
+    """
+
+    def __init__(self, config: AttentionDP3Config):
+        super().__init__()
+        self.config = config
+        state_dim = config.robot_state_feature.shape[0]
+        self.field_channels = [FIELD_CHANNELS[f] for f in config.fields] if config.uses_attention else []
+        early = config.uses_attention and config.fusion == "early"
+        extra_point_channels = len(self.field_channels) if early else 0
+        self.point_encoder = PointNetEncoder(
+            3 + extra_point_channels, config.pointnet_hidden_dims, config.encoder_output_dim
+        )
+        self.state_encoder = StateEncoder(state_dim, config.state_hidden_dim, config.state_output_dim)
+        self.field_encoder = None
+        cond_per_step = config.encoder_output_dim + config.state_output_dim
+        if config.uses_attention and not early:
+            self.field_encoder = TriFieldEncoder(
+                len(self.field_channels),
+                config.fusion,
+                config.field_encoder == "geometric",
+                config.field_hidden_dims,
+                config.field_feature_dim,
+            )
+            cond_per_step += config.field_feature_dim
+        self.unet = DiffusionConditionalUnet1d(config, global_cond_dim=cond_per_step * config.n_obs_steps)
+        self.noise_scheduler = DDIMScheduler(
+            num_train_timesteps=config.num_train_timesteps,
+            beta_start=config.beta_start,
+            beta_end=config.beta_end,
+            beta_schedule=config.beta_schedule,
+            clip_sample=config.clip_sample,
+            clip_sample_range=config.clip_sample_range,
+            set_alpha_to_one=True,
+            steps_offset=0,
+            prediction_type=config.prediction_type,
+        )
+        # The crop box doubles as the point-cloud normaliser. Persistent buffers: a checkpoint keeps
+        # the box it was trained with even when a user crops differently at rollout.
+        self.register_buffer("workspace_min", torch.tensor(config.workspace_min, dtype=torch.float32))
+        self.register_buffer("workspace_max", torch.tensor(config.workspace_max, dtype=torch.float32))
+
+    def _prepare_global_conditioning(self, batch: dict[str, Tensor]) -> Tensor:
+        """``(B, n_obs_steps * cond_per_step)`` from the last ``n_obs_steps`` observation frames."""
+        state = batch[OBS_STATE][:, : self.config.n_obs_steps]
+        points = batch[OBS_POINT_CLOUD][:, : self.config.n_obs_steps]
+        b, t = state.shape[:2]
+        xyz = 2 * (points - self.workspace_min) / (self.workspace_max - self.workspace_min) - 1
+        xyz = xyz.flatten(0, 1)
+        features = [self.state_encoder(state.flatten(0, 1))]
+        fields = None
+        if self.field_channels:
+            fields = batch[OBS_ATTENTION_FIELDS][:, : self.config.n_obs_steps].flatten(0, 1)[..., self.field_channels]
+        if self.field_encoder is None and fields is not None:
+            features.insert(0, self.point_encoder(torch.cat([xyz, fields], dim=-1)))
+        else:
+            features.insert(0, self.point_encoder(xyz))
+        if self.field_encoder is not None:
+            features.append(self.field_encoder(fields, xyz))
+        return torch.cat(features, dim=-1).reshape(b, t, -1).flatten(1)
+
+    def conditional_sample(self, batch_size: int, global_cond: Tensor, noise: Tensor | None = None) -> Tensor:
+        """DDIM sampling of a normalised action trajectory ``(B, horizon, A)``."""
+        shape = (batch_size, self.config.horizon, self.config.action_feature.shape[0])
+        sample = (
+            torch.randn(shape, device=global_cond.device, dtype=global_cond.dtype)
+            if noise is None
+            else noise.to(device=global_cond.device, dtype=global_cond.dtype)
+        )
+        scheduler = copy.copy(self.noise_scheduler)
+        scheduler.set_timesteps(self.config.num_inference_steps)
+        for t in scheduler.timesteps:
+            timestep = torch.full((batch_size,), int(t), dtype=torch.long, device=sample.device)
+            model_output = self.unet(sample, timestep, global_cond=global_cond)
+            sample = scheduler.step(model_output, t, sample).prev_sample
+        return sample
+
+    def generate_actions(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """The executed part of a sampled chunk: ``(B, n_action_steps, A)``, from index ``n_obs_steps - 1``."""
+        global_cond = self._prepare_global_conditioning(batch)
+        trajectory = self.conditional_sample(global_cond.shape[0], global_cond, noise=noise)
+        start = self.config.n_obs_steps - 1
+        return trajectory[:, start : start + self.config.n_action_steps]
+
+    def compute_loss(self, batch: dict[str, Tensor]) -> Tensor:
+        """DP3's objective: MSE of the x0 (or epsilon) prediction over the whole horizon."""
+        global_cond = self._prepare_global_conditioning(batch)
+        trajectory = batch[ACTION]
+        noise = torch.randn_like(trajectory)
+        timesteps = torch.randint(
+            0, self.noise_scheduler.config.num_train_timesteps, (trajectory.shape[0],), device=trajectory.device
+        )
+        noisy = self.noise_scheduler.add_noise(trajectory, noise, timesteps)
+        prediction = self.unet(noisy, timesteps, global_cond=global_cond)
+        target = trajectory if self.config.prediction_type == "sample" else noise
+        return nn.functional.mse_loss(prediction, target)
+
+
+def _check_finite(batch: dict[str, Tensor], keys: list[str]) -> None:
+    for key in keys:
+        if key in batch and not torch.isfinite(batch[key]).all():
+            raise ValueError(
+                f"'{key}' contains NaN or inf. Check the robot's readings (a disconnected motor or camera) "
+                "or the dataset; the policy will not act on non-finite input."
+            )
+
+
+class AttentionDP3Policy(PreTrainedPolicy):
+    """Attention-DP3 (paper: DP3 + geometry-aligned tri-field attention), as a LeRobot policy."""
+
+    config_class = AttentionDP3Config
+    name = "attention_dp3"
+
+    def __init__(self, config: AttentionDP3Config, dataset_stats=None, **kwargs):
+        super().__init__(config)
+        if config.type != self.name:
+            raise TypeError(
+                f"{type(self).__name__} got a '{config.type}' config. Load a '{config.type}' checkpoint with "
+                f"its own class (DP3Policy for dp3, AttentionDP3Policy for attention_dp3)."
+            )
+        config.validate_features()
+        self.model = AttentionDP3Model(config)
+        # EMA of the weights (DP3: power 0.75, max 0.9999). The EMA copy is what inference uses and what
+        # a checkpoint holds; diffusers' EMAModel (given no parameters of its own) supplies the decay.
+        self.ema_model: AttentionDP3Model | None = None
+        if config.use_ema:
+            self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
+        self._ema_schedule = EMAModel([], decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power)
+        self._ema_steps = 0
+        # Derived inference weights (a bf16 U-Net), kept out of the module tree and the state dict.
+        self._inference_cache: dict[str, nn.Module] = {}
+        self.reset()
+
+    @property
+    def _observation_keys(self) -> list[str]:
+        return [OBS_STATE, OBS_POINT_CLOUD] + ([OBS_ATTENTION_FIELDS] if self.config.uses_attention else [])
+
+    def get_optim_params(self) -> dict:
+        return self.model.parameters()
+
+    def reset(self):
+        """Clear the observation and action queues (call at every episode start)."""
+        self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self._observation_keys}
+        self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
+
+    def _inference_model(self) -> AttentionDP3Model:
+        return self.ema_model if self.ema_model is not None else self.model
+
+    def _unet_for_inference(self, model: AttentionDP3Model) -> nn.Module:
+        if self.config.inference_dtype != "bfloat16":
+            return model.unet
+        if "bf16_unet" not in self._inference_cache:
+            self._inference_cache["bf16_unet"] = copy.deepcopy(model.unet).to(torch.bfloat16).eval()
+        return self._inference_cache["bf16_unet"]
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """``(B, n_action_steps, A)`` normalised actions from stacked observations ``(B, n_obs_steps, ...)``.
+
+        Online (queues filled by ``select_action``) the queues are stacked; offline (a direct call with a
+        preprocessed batch) a key without the time axis is repeated over ``n_obs_steps`` frames.
+        """
+        if any(len(self._queues[k]) for k in self._observation_keys):
+            batch = {k: torch.stack(list(self._queues[k]), dim=1) for k in self._observation_keys}
+        else:
+            batch = {k: self._with_time_axis(k, batch[k]) for k in self._observation_keys}
+        _check_finite(batch, self._observation_keys)
+        model = self._inference_model()
+        if self.config.inference_dtype == "bfloat16":
+            actions = self._generate_bf16(model, batch, noise)
+        else:
+            actions = model.generate_actions(batch, noise=noise)
+        if not torch.isfinite(actions).all():
+            raise FloatingPointError("The policy produced a non-finite action; refusing to return it.")
+        return actions
+
+    def _with_time_axis(self, key: str, value: Tensor) -> Tensor:
+        frame_ndim = 1 if key == OBS_STATE else 2
+        if value.ndim == frame_ndim + 1:
+            return value.unsqueeze(1).expand(-1, self.config.n_obs_steps, *value.shape[1:])
+        return value
+
+    def _generate_bf16(self, model: AttentionDP3Model, batch: dict[str, Tensor], noise: Tensor | None) -> Tensor:
+        global_cond = model._prepare_global_conditioning(batch)
+        unet = self._unet_for_inference(model)
+        full_unet, model.unet = model.unet, unet
+        try:
+            trajectory = model.conditional_sample(global_cond.shape[0], global_cond.to(torch.bfloat16), noise)
+        finally:
+            model.unet = full_unet
+        start = self.config.n_obs_steps - 1
+        return trajectory[:, start : start + self.config.n_action_steps].float()
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """One action ``(B, A)``; a new chunk is sampled every ``n_action_steps`` calls."""
+        batch = {k: v for k, v in batch.items() if k != ACTION}
+        for key in self._observation_keys:
+            if key not in batch:
+                raise KeyError(
+                    f"select_action needs '{key}'; run the policy's preprocessor on the observation first "
+                    "(make_pre_post_processors(config, pretrained_path=...))."
+                )
+        _check_finite(batch, self._observation_keys)
+        self._queues = populate_queues(self._queues, batch)
+        if len(self._queues[ACTION]) == 0:
+            self._queues[ACTION].extend(self.predict_action_chunk(batch, noise=noise).transpose(0, 1))
+        return self._queues[ACTION].popleft()
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict | None]:
+        _check_finite(batch, self._observation_keys + [ACTION])
+        loss = self.model.compute_loss(batch)
+        return loss, {"loss": loss.item()}
+
+    def update(self) -> None:
+        """Called by ``lerobot-train`` after each optimizer step: advance the EMA weights."""
+        if self.ema_model is None:
+            return
+        self._ema_steps += 1
+        decay = self._ema_schedule.get_decay(self._ema_steps)
+        with torch.no_grad():
+            ema, live = list(self.ema_model.parameters()), list(self.model.parameters())
+            torch._foreach_lerp_(ema, live, 1.0 - decay)
+        self._inference_cache.clear()
+
+    def _apply(self, fn, *args, **kwargs):
+        # A device or dtype move invalidates the derived inference weights.
+        getattr(self, "_inference_cache", {}).clear()
+        return super()._apply(fn, *args, **kwargs)
+
+    def _save_pretrained(self, save_directory, state_dict: dict[str, Tensor] | None = None) -> None:
+        """Write the config and the EMA weights under the ``model.`` prefix (one set of weights)."""
+        self.config._save_pretrained(save_directory)
+        source = state_dict if state_dict is not None else self.state_dict()
+        prefix = "ema_model." if self.ema_model is not None else "model."
+        weights = {
+            "model." + k[len(prefix) :]: v.detach().contiguous().cpu()
+            for k, v in source.items()
+            if k.startswith(prefix)
+        }
+        save_file(weights, str(save_directory / SAFETENSORS_SINGLE_FILE), metadata={"format": "pt"})
+
+    @classmethod
+    def _load_as_safetensor(cls, model: AttentionDP3Policy, model_file: str, map_location: str, strict: bool):
+        """Load ``model.*`` weights into the model and its EMA copy; any missing or extra key is an error."""
+        weights = load_file(model_file, device="cpu")
+        expected = {"model." + k: v for k, v in model.model.state_dict().items()}
+        missing = sorted(set(expected) - set(weights))
+        unexpected = sorted(set(weights) - set(expected))
+        wrong = sorted(k for k in set(expected) & set(weights) if expected[k].shape != weights[k].shape)
+        if missing or unexpected or wrong:
+            hint = "The checkpoint was trained with a different configuration."
+            if any(k.startswith("model.field_encoder.") for k in missing) and not any(
+                k.startswith("model.field_encoder.") for k in weights
+            ):
+                hint = "The checkpoint has no attention branch: it is a dp3 checkpoint; load it as dp3."
+            elif any(k.startswith("model.field_encoder.") for k in unexpected):
+                hint = "The checkpoint has an attention branch: load it as attention_dp3."
+            raise CheckpointMismatchError(
+                f"{model_file} does not match a {model.name} policy built from its config: "
+                f"{len(missing)} missing (e.g. {missing[:3]}), {len(unexpected)} unexpected (e.g. {unexpected[:3]}), "
+                f"{len(wrong)} with wrong shapes (e.g. {wrong[:3]}). {hint}"
+            )
+        state = {k[len("model.") :]: v for k, v in weights.items()}
+        model.model.load_state_dict(state, strict=True)
+        if model.ema_model is not None:
+            model.ema_model.load_state_dict(state, strict=True)
+        model.to(map_location)
+        return model
+
+
+class DP3Policy(AttentionDP3Policy):
+    """DP3 (Ze et al., 2024) as a LeRobot policy: point cloud + state, no attention branch."""
+
+    config_class = DP3Config
+    name = "dp3"

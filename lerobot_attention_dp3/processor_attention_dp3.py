@@ -1,0 +1,365 @@
+"""Pre/post-processing pipelines of the ``attention_dp3`` and ``dp3`` policies.
+
+The preprocessor is LeRobot's default pipeline with one step of ours between the device move and the
+normalizer (depth must be turned into metres before any normalization touches it)::
+
+    rename -> add batch dim -> device -> attention_dp3_observation_processor -> normalizer
+
+The same pipeline runs in training (float depth in the dataset's unit, ``(B, T, 1, H, W)``), in
+evaluation and on the robot (uint16 raw depth, ``(B, 1, H, W)``): there is one preprocessing path.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from lerobot.configs import PipelineFeatureType, PolicyFeature
+from lerobot.configs.types import FeatureType
+from lerobot.processor import (
+    ObservationProcessorStep,
+    PolicyAction,
+    PolicyProcessorPipeline,
+    ProcessorStepRegistry,
+    TransitionKey,
+)
+from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
+from torch import Tensor
+
+from . import geometry
+from .calibration import CameraCalibration
+from .configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD, AttentionDP3Config
+
+logger = logging.getLogger(__name__)
+
+DEPTH_UNITS_M = {"mm": 0.001, "m": 1.0}
+
+
+class EmptyPointCloudError(ValueError):
+    """A depth frame left no valid point inside the workspace box."""
+
+
+@dataclass
+@ProcessorStepRegistry.register(name="attention_dp3_observation_processor")
+class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
+    """Depth (+ target mask) -> ``observation.point_cloud`` (+ ``observation.attention_fields``).
+
+    For every observation frame: depth to metres, back-projection with the depth intrinsics, transform to
+    the robot base frame, crop to the workspace box, exact farthest point sampling to ``num_points``;
+    with ``use_mask``, each sampled point is projected into the colour camera, the mask is read at the
+    nearest pixel and the tri-field ``[m, m * D, 1 - m]`` is built (paper eqs. 1-5).
+
+    Inputs (any leading dims ``...``, e.g. ``(B,)`` at rollout or ``(B, T)`` in training):
+        ``observation.images.<camera>_depth``: (..., 1, H, W) uint16 raw units (``depth.unit_m`` of the
+        calibration) or float in ``dataset_depth_unit`` ("mm" or "m", LeRobot's ``depth_output_unit``).
+        ``observation.images.<camera>_mask`` (with ``use_mask``): (..., C, H, W) bool, uint8 (255 =
+        target) or float in [0, 1] (> 0.5 = target), C = 1 or 3, colour-image size.
+
+    Outputs:
+        ``observation.point_cloud``: (..., N, 3) float32, robot base frame, metres.
+        ``observation.attention_fields``: (..., N, 3) float32, [targetness, saliency, backgroundness].
+
+    A frame with no valid point in the box raises :class:`EmptyPointCloudError` in training (batches
+    that carry an action); at rollout the previous frame's output is reused for that batch element
+    (counted in ``empty_frames``, logged) and only a first frame with no point raises.
+
+    On CPU, outputs are cached per distinct (depth, mask) frame (``cache_frames`` entries, LRU), so
+    repeated epochs over a dataset pay for the geometry once.
+    """
+
+    camera: str = "front"
+    calibration: dict[str, Any] | None = None
+    calibration_file: str | None = None
+    workspace_min: list[float] = field(default_factory=lambda: [-1.0, -1.0, -1.0])
+    workspace_max: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])
+    num_points: int = 1024
+    max_depth_m: float = 3.0
+    dataset_depth_unit: str = "mm"
+    max_fps_input_points: int = 16384
+    target_points: float = 0.0
+    use_mask: bool = True
+    cache_frames: int = 20000
+
+    def __post_init__(self):
+        if self.calibration_file:
+            self.calibration = CameraCalibration.load(self.calibration_file).to_dict()
+            self.calibration_file = None
+        if self.calibration is None:
+            raise ValueError(
+                "attention_dp3_observation_processor: no camera calibration. Set --policy.calibration_file "
+                "to the camera's calibration JSON (see calibration/README.md)."
+            )
+        self._calib = CameraCalibration.from_dict(self.calibration, source="of the preprocessor")
+        if self._calib.camera != self.camera:
+            raise ValueError(
+                f"The calibration is for camera '{self._calib.camera}' but the policy uses camera "
+                f"'{self.camera}'. Pass the calibration of camera '{self.camera}' or set --policy.camera."
+            )
+        if self.dataset_depth_unit not in DEPTH_UNITS_M:
+            raise ValueError(
+                f"dataset_depth_unit={self.dataset_depth_unit!r}: use 'mm' or 'm' "
+                "(the dataset's --dataset.depth_output_unit)."
+            )
+        self.depth_key = f"observation.images.{self.camera}_depth"
+        self.mask_key = f"observation.images.{self.camera}_mask"
+        self._device_cache: dict[torch.device, dict[str, Tensor]] = {}
+        self._cache: OrderedDict[bytes, tuple[Tensor, Tensor | None]] = OrderedDict()
+        self._last: tuple[Tensor, Tensor | None] | None = None
+        self.empty_frames = 0
+
+    def get_config(self) -> dict[str, Any]:
+        return {
+            "camera": self.camera,
+            "calibration": self.calibration,
+            "workspace_min": list(self.workspace_min),
+            "workspace_max": list(self.workspace_max),
+            "num_points": self.num_points,
+            "max_depth_m": self.max_depth_m,
+            "dataset_depth_unit": self.dataset_depth_unit,
+            "max_fps_input_points": self.max_fps_input_points,
+            "target_points": self.target_points,
+            "use_mask": self.use_mask,
+            "cache_frames": self.cache_frames,
+        }
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        observation = dict(features.get(PipelineFeatureType.OBSERVATION, {}))
+        observation[OBS_POINT_CLOUD] = PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, 3))
+        if self.use_mask:
+            observation[OBS_ATTENTION_FIELDS] = PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, 3))
+        return {**features, PipelineFeatureType.OBSERVATION: observation}
+
+    def _constants(self, device: torch.device) -> dict[str, Tensor]:
+        if device not in self._device_cache:
+            c = self._calib
+            rays = geometry.pixel_rays(c.depth.K, c.depth.dist, c.depth.width, c.depth.height)
+
+            def tensor(array):
+                return torch.as_tensor(np.asarray(array), dtype=torch.float32, device=device)
+
+            self._device_cache[device] = {
+                "rays": tensor(rays),
+                "T_base_depth": tensor(c.T_base_depth),
+                "T_color_base": tensor(c.T_color_base),
+                "K_color": tensor(c.color.K),
+                "dist_color": tensor(c.color.dist),
+                "box_min": tensor(self.workspace_min),
+                "box_max": tensor(self.workspace_max),
+            }
+        return self._device_cache[device]
+
+    def _depth_unit_m(self, depth: Tensor) -> float:
+        if depth.dtype.is_floating_point:
+            return DEPTH_UNITS_M[self.dataset_depth_unit]
+        if depth.dtype in (torch.uint8, torch.bool, torch.int8):
+            raise TypeError(
+                f"'{self.depth_key}' has dtype {depth.dtype}; depth must be uint16 raw sensor units or float "
+                f"in '{self.dataset_depth_unit}'. Record depth with use_depth=true (LeRobot writes uint16)."
+            )
+        return self._calib.depth_unit_m
+
+    def _check_depth(self, depth: Tensor, unit_m: float) -> Tensor:
+        c = self._calib.depth
+        if depth.ndim < 3 or depth.shape[-3] != 1 or tuple(depth.shape[-2:]) != (c.height, c.width):
+            raise ValueError(
+                f"'{self.depth_key}' has shape {tuple(depth.shape)}; expected (..., 1, {c.height}, {c.width}) "
+                "to match the calibration's depth stream. Check the camera resolution or the calibration file."
+            )
+        if depth.dtype.is_floating_point:
+            finite = depth[torch.isfinite(depth) & (depth > 0)]
+            if finite.numel() > 100:
+                median_m = float(finite.float().median()) * unit_m
+                if not 0.02 <= median_m <= 20.0:
+                    raise ValueError(
+                        f"'{self.depth_key}' median depth is {median_m:.4g} m if read in "
+                        f"'{self.dataset_depth_unit}': the depth unit is wrong. Set the policy's "
+                        "dataset_depth_unit to the dataset's --dataset.depth_output_unit ('mm' or 'm')."
+                    )
+        return depth[..., 0, :, :]
+
+    def _check_mask(self, mask: Tensor) -> Tensor:
+        c = self._calib.color
+        if mask.ndim < 3 or mask.shape[-3] not in (1, 3) or tuple(mask.shape[-2:]) != (c.height, c.width):
+            raise ValueError(
+                f"'{self.mask_key}' has shape {tuple(mask.shape)}; expected (..., 1 or 3, {c.height}, "
+                f"{c.width}), the colour image's size. Segment the colour image of camera '{self.camera}'."
+            )
+        if mask.dtype == torch.bool:
+            return mask[..., 0, :, :]
+        if mask.dtype == torch.uint8:
+            return mask[..., 0, :, :] > 127
+        if mask.dtype.is_floating_point:
+            return mask[..., 0, :, :] > 0.5
+        raise TypeError(
+            f"'{self.mask_key}' has dtype {mask.dtype}; use bool, uint8 (255 = target) or float in [0, 1]."
+        )
+
+    def _frame(self, depth_m: Tensor, mask: Tensor | None, const: dict[str, Tensor]) -> tuple[Tensor, Tensor] | None:
+        """One frame: (H, W) metres [+ (H, W) bool mask] -> cropped candidate points and their mask values."""
+        points = geometry.transform_points(geometry.backproject(depth_m, const["rays"]), const["T_base_depth"])
+        keep = (depth_m.flatten() > 0) & geometry.in_box(points, const["box_min"], const["box_max"])
+        points = points[keep]
+        if points.shape[0] == 0:
+            return None
+        points = points[geometry.even_subset(points.shape[0], self.max_fps_input_points, points.device)]
+        if mask is None or self.target_points <= 0:
+            return points, torch.empty(0, dtype=torch.bool, device=points.device)
+        c = self._calib.color
+        uv, visible = geometry.project_points(
+            geometry.transform_points(points, const["T_color_base"]), const["K_color"], const["dist_color"],
+            c.width, c.height,
+        )
+        return points, geometry.lookup(mask, uv, visible)
+
+    def _sample(self, points: Tensor, on_target: Tensor) -> Tensor:
+        """FPS to ``num_points``, reserving ``target_points`` of them for points on the lifted mask."""
+        n_target = int(round(self.target_points * self.num_points)) if on_target.numel() else 0
+        if n_target == 0 or not bool(on_target.any()):
+            return points[geometry.farthest_point_sample(points, self.num_points)]
+        target = points[on_target]
+        n_target = min(n_target, target.shape[0])
+        chosen_target = target[geometry.farthest_point_sample(target, n_target)]
+        rest = points[geometry.farthest_point_sample(points, self.num_points - n_target)]
+        return torch.cat([chosen_target, rest], dim=0)
+
+    def _fields(self, points: Tensor, mask: Tensor, const: dict[str, Tensor]) -> Tensor:
+        c = self._calib.color
+        uv, visible = geometry.project_points(
+            geometry.transform_points(points, const["T_color_base"]), const["K_color"], const["dist_color"],
+            c.width, c.height,
+        )
+        m = geometry.lookup(mask, uv, visible)
+        if not bool(m.any()):
+            return geometry.tri_field(m, torch.zeros_like(m, dtype=torch.float32))
+        distance = geometry.mask_distance_field(mask.cpu().numpy())
+        saliency = geometry.lookup(torch.from_numpy(distance).to(points.device), uv, visible)
+        return geometry.tri_field(m, saliency)
+
+    def _cache_key(self, depth: Tensor, mask: Tensor | None) -> bytes | None:
+        if self.cache_frames <= 0 or depth.device.type != "cpu":
+            return None
+        digest = hashlib.blake2b(depth.contiguous().numpy().tobytes(), digest_size=16)
+        if mask is not None:
+            digest.update(np.packbits(mask.numpy()).tobytes())
+        return digest.digest()
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        if self.depth_key not in observation:
+            raise KeyError(
+                f"The observation has no '{self.depth_key}' (keys: {sorted(observation)}). Record camera "
+                f"'{self.camera}' with use_depth=true, or set --policy.camera to the RGB-D camera's name."
+            )
+        raw_depth = torch.as_tensor(observation[self.depth_key])
+        unit_m = self._depth_unit_m(raw_depth)
+        depth = self._check_depth(raw_depth, unit_m)
+        masks = None
+        if self.use_mask:
+            if self.mask_key not in observation:
+                raise KeyError(
+                    f"The observation has no '{self.mask_key}'. Annotate the dataset with masks "
+                    "(python -m lerobot_attention_dp3.annotate) or choose a segmenter, or train policy type dp3."
+                )
+            masks = self._check_mask(torch.as_tensor(observation[self.mask_key], device=depth.device))
+        lead = depth.shape[:-2]
+        flat_depth = depth.reshape(-1, *depth.shape[-2:])
+        flat_masks = None if masks is None else masks.reshape(-1, *masks.shape[-2:])
+        # Training and offline-evaluation batches carry the action; rollout observations do not.
+        training = self._current_transition.get(TransitionKey.ACTION) is not None
+        const = self._constants(depth.device)
+        clouds, fields = [], []
+        for i in range(flat_depth.shape[0]):
+            mask_i = None if flat_masks is None else flat_masks[i]
+            key = self._cache_key(flat_depth[i], mask_i)
+            if key is not None and key in self._cache:
+                self._cache.move_to_end(key)
+                cloud, field_i = self._cache[key]
+            else:
+                cloud, field_i = self._compute(flat_depth[i], unit_m, mask_i, const, i, training)
+                if key is not None:
+                    self._cache[key] = (cloud, field_i)
+                    if len(self._cache) > self.cache_frames:
+                        self._cache.popitem(last=False)
+            clouds.append(cloud)
+            fields.append(field_i)
+        observation[OBS_POINT_CLOUD] = torch.stack(clouds).reshape(*lead, self.num_points, 3)
+        if self.use_mask:
+            observation[OBS_ATTENTION_FIELDS] = torch.stack(fields).reshape(*lead, self.num_points, 3)
+        if not training:
+            self._last = (observation[OBS_POINT_CLOUD], observation.get(OBS_ATTENTION_FIELDS))
+        return observation
+
+    def _compute(
+        self, depth: Tensor, unit_m: float, mask: Tensor | None, const: dict[str, Tensor], index: int, training: bool
+    ) -> tuple[Tensor, Tensor | None]:
+        depth_m = geometry.depth_to_metres(depth, unit_m, self.max_depth_m)
+        candidates = self._frame(depth_m, mask, const)
+        if candidates is None:
+            return self._empty(index, depth_m, training)
+        cloud = self._sample(*candidates)
+        return cloud, (self._fields(cloud, mask, const) if mask is not None else None)
+
+    def _empty(self, index: int, depth_m: Tensor, training: bool) -> tuple[Tensor, Tensor | None]:
+        valid = int((depth_m > 0).sum())
+        where = (
+            f"no valid depth pixel (0, NaN, inf or beyond max_depth_m={self.max_depth_m})"
+            if valid == 0
+            else f"{valid} valid depth pixels but none inside the workspace box "
+            f"[{self.workspace_min}, {self.workspace_max}] (robot base frame, metres)"
+        )
+        fix = "Check the camera, the calibration's T_base_color and --policy.workspace_min/max."
+        if training or self._last is None:
+            raise EmptyPointCloudError(f"'{self.depth_key}' frame {index}: {where}. {fix}")
+        self.empty_frames += 1
+        logger.warning("'%s' frame %d: %s; reusing the previous frame's points (%d so far).", self.depth_key,
+                       index, where, self.empty_frames)
+
+        def previous(last: Tensor | None) -> Tensor | None:
+            if last is None:
+                return None
+            frames = last.reshape(-1, self.num_points, 3)
+            return frames[index % frames.shape[0]]
+
+        return previous(self._last[0]), previous(self._last[1])
+
+    def reset(self) -> None:
+        self._last = None
+
+
+def make_attention_dp3_pre_post_processors(
+    config: AttentionDP3Config,
+    dataset_stats: dict[str, dict[str, Tensor]] | None = None,
+) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
+    """The ``attention_dp3`` pipelines: LeRobot's default steps with the observation step before the normalizer."""
+    steps = make_default_policy_processor_steps(config, dataset_stats)
+    observation_step = AttentionDP3ObservationProcessorStep(
+        camera=config.camera,
+        calibration=config.calibration,
+        workspace_min=list(config.workspace_min),
+        workspace_max=list(config.workspace_max),
+        num_points=config.num_points,
+        max_depth_m=config.max_depth_m,
+        dataset_depth_unit=config.dataset_depth_unit,
+        max_fps_input_points=config.max_fps_input_points,
+        target_points=config.target_points,
+        use_mask=config.uses_attention,
+        cache_frames=config.point_cloud_cache_frames,
+    )
+    return make_policy_processor_pipelines(
+        input_steps=[steps.rename_observations, steps.add_batch_dim, steps.to_device, observation_step, steps.normalize],
+        output_steps=[steps.unnormalize, steps.to_cpu],
+    )
+
+
+def make_dp3_pre_post_processors(
+    config: AttentionDP3Config,
+    dataset_stats: dict[str, dict[str, Tensor]] | None = None,
+) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
+    """The ``dp3`` pipelines: the same as ``attention_dp3`` without masks and fields."""
+    return make_attention_dp3_pre_post_processors(config, dataset_stats)

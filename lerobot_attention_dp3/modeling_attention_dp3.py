@@ -214,6 +214,15 @@ class AttentionDP3Model(nn.Module):
         return nn.functional.mse_loss(prediction, target)
 
 
+class _CastTo(nn.Module):
+    def __init__(self, dtype: torch.dtype):
+        super().__init__()
+        self.dtype = dtype
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x.to(self.dtype)
+
+
 def _check_finite(batch: dict[str, Tensor], keys: list[str]) -> None:
     for key in keys:
         if key in batch and not torch.isfinite(batch[key]).all():
@@ -268,7 +277,10 @@ class AttentionDP3Policy(PreTrainedPolicy):
         if self.config.inference_dtype != "bfloat16":
             return model.unet
         if "bf16_unet" not in self._inference_cache:
-            self._inference_cache["bf16_unet"] = copy.deepcopy(model.unet).to(torch.bfloat16).eval()
+            unet = copy.deepcopy(model.unet).to(torch.bfloat16).eval()
+            # LeRobot's sinusoidal step embedding always returns float32: cast it for the bf16 layers.
+            unet.diffusion_step_encoder.insert(1, _CastTo(torch.bfloat16))
+            self._inference_cache["bf16_unet"] = unet
         return self._inference_cache["bf16_unet"]
 
     @torch.no_grad()

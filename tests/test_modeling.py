@@ -1,0 +1,239 @@
+"""The DP3 model and the attention branch: sizes, variants, action queue, EMA, checkpoints, bad input."""
+
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_attention_dp3 import AttentionDP3Config, AttentionDP3Policy, DP3Config, DP3Policy
+from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
+from lerobot_attention_dp3.modeling_attention_dp3 import CheckpointMismatchError, PointNetEncoder
+from lerobot_attention_dp3.synthetic import make_calibration
+
+STATE_DIM = ACTION_DIM = 6
+N = 64
+
+
+def config(cls=AttentionDP3Config, **kwargs):
+    calib = make_calibration(160, 120)
+    params = dict(calibration=calib.to_dict(), unet_preset="tiny", num_points=N, device="cpu")
+    params.update(kwargs)
+    cfg = cls(**params)
+    cfg.input_features = {
+        "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+        "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, 120, 160)),
+        "observation.images.front_depth": PolicyFeature(FeatureType.VISUAL, (1, 96, 128)),
+        "observation.images.front_mask": PolicyFeature(FeatureType.VISUAL, (3, 120, 160)),
+    }
+    cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))}
+    return cfg
+
+
+def batch(b=2, t=2, seed=0, horizon=16):
+    g = torch.Generator().manual_seed(seed)
+    fields = (torch.rand(b, t, N, 1, generator=g) > 0.8).float()
+    return {
+        "observation.state": torch.rand(b, t, STATE_DIM, generator=g) * 2 - 1,
+        OBS_POINT_CLOUD: torch.rand(b, t, N, 3, generator=g) * 0.3,
+        OBS_ATTENTION_FIELDS: torch.cat([fields, fields * torch.rand(b, t, N, 1, generator=g), 1 - fields], -1),
+        "action": torch.rand(b, horizon, ACTION_DIM, generator=g) * 2 - 1,
+    }
+
+
+def params(module):
+    return sum(p.numel() for p in module.parameters())
+
+
+def test_pointnet_is_dp3_size():
+    assert params(PointNetEncoder(3, [64, 128, 256], 64)) == 59072
+
+
+def test_default_sizes_match_dp3_and_the_paper():
+    dp3 = DP3Policy(config(DP3Config, unet_preset=None, use_ema=False))
+    attn = AttentionDP3Policy(config(unet_preset=None, use_ema=False))
+    assert params(dp3.model) / 1e6 == pytest.approx(255.2, abs=0.1)  # DP3's 255.2 M
+    assert (params(attn.model) - params(dp3.model)) / 1e6 == pytest.approx(3.8, abs=0.1)  # the paper's +3.8 M
+    assert params(attn.model.field_encoder) / 1e6 == pytest.approx(0.164, abs=0.01)
+
+
+@pytest.mark.parametrize(
+    "kwargs, point_in, cond",
+    [
+        (dict(fusion="late"), 3, 2 * 192),
+        (dict(fusion="shared"), 3, 2 * 192),
+        (dict(fusion="early"), 6, 2 * 128),
+        (dict(fields=["T", "B"], fusion="early"), 5, 2 * 128),
+        (dict(fields=["I"], field_encoder="geometric"), 3, 2 * 192),
+    ],
+)
+def test_fusion_variants_train_and_sample(kwargs, point_in, cond):
+    policy = AttentionDP3Policy(config(**kwargs))
+    assert policy.model.point_encoder.mlp[0].in_features == point_in
+    assert policy.model._prepare_global_conditioning(batch()).shape == (2, cond)
+    loss, info = policy.forward(batch())
+    loss.backward()
+    assert torch.isfinite(loss) and info["loss"] == pytest.approx(loss.item())
+    chunk = policy.predict_action_chunk(batch())
+    assert chunk.shape == (2, 8, ACTION_DIM) and chunk.abs().max() <= 1.0  # clip_sample keeps [-1, 1]
+
+
+def test_late_fusion_has_one_encoder_per_field():
+    policy = AttentionDP3Policy(config(fields=["T", "I"]))
+    assert len(policy.model.field_encoder.encoders) == 2
+    assert policy.model.field_encoder.encoders[0].mlp[0].in_features == 1
+    geometric = AttentionDP3Policy(config(field_encoder="geometric"))
+    assert geometric.model.field_encoder.encoders[0].mlp[0].in_features == 4
+
+
+def test_fields_change_the_conditioning_but_dp3_ignores_them():
+    attn = AttentionDP3Policy(config())
+    b1, b2 = batch(), batch()
+    b2[OBS_ATTENTION_FIELDS] = torch.tensor([0.0, 0.0, 1.0]).expand_as(b2[OBS_ATTENTION_FIELDS])  # no target
+    assert not torch.allclose(attn.model._prepare_global_conditioning(b1), attn.model._prepare_global_conditioning(b2))
+    dp3 = DP3Policy(config(DP3Config))
+    assert dp3.model.field_encoder is None
+    assert torch.equal(dp3.model._prepare_global_conditioning(b1), dp3.model._prepare_global_conditioning(b2))
+
+
+def test_select_action_queue_samples_once_per_chunk():
+    policy = AttentionDP3Policy(config()).eval()
+    calls = []
+    original = policy.ema_model.generate_actions
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    policy.ema_model.generate_actions = counting
+    obs = {k: v[:, -1] for k, v in batch(b=1).items() if k != "action"}
+    actions = [policy.select_action(obs) for _ in range(9)]
+    assert len(calls) == 2 and all(a.shape == (1, ACTION_DIM) for a in actions)
+    policy.reset()
+    assert len(policy._queues["action"]) == 0 and len(policy._queues[OBS_POINT_CLOUD]) == 0
+
+
+def test_select_action_uses_the_executed_part_of_the_chunk():
+    policy = AttentionDP3Policy(config()).eval()
+    noise = torch.randn(1, 16, ACTION_DIM)
+    obs = {k: v[:, -1] for k, v in batch(b=1).items() if k != "action"}
+    first = policy.select_action(obs, noise=noise)
+    policy.reset()
+    trajectory = policy.ema_model.conditional_sample(
+        1, policy.ema_model._prepare_global_conditioning({k: v.unsqueeze(1).expand(-1, 2, *v.shape[1:]) for k, v in obs.items()}), noise
+    )
+    assert torch.allclose(first, trajectory[:, 1])  # index n_obs_steps - 1
+
+
+def test_same_noise_same_actions():
+    policy = AttentionDP3Policy(config()).eval()
+    noise = torch.randn(2, 16, ACTION_DIM)
+    assert torch.equal(policy.predict_action_chunk(batch(), noise=noise), policy.predict_action_chunk(batch(), noise=noise))
+
+
+def test_ema_follows_dp3_schedule_and_is_what_gets_saved(tmp_path):
+    policy = AttentionDP3Policy(config())
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
+    before = [p.clone() for p in policy.ema_model.parameters()]
+    for _ in range(3):
+        loss, _ = policy.forward(batch())
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        policy.update()
+    # diffusers' warm-up decay: 1 - (1 + step)^-0.75 with step = updates - 1: 0 for the first update
+    assert policy._ema_schedule.get_decay(1) == 0.0
+    assert policy._ema_schedule.get_decay(3) == pytest.approx(1 - 3 ** -0.75)
+    live, ema = list(policy.model.parameters()), list(policy.ema_model.parameters())
+    assert not all(torch.equal(a, b) for a, b in zip(live, ema))
+    assert not all(torch.equal(a, b) for a, b in zip(before, ema))
+    policy.save_pretrained(tmp_path)
+    loaded = AttentionDP3Policy.from_pretrained(tmp_path)
+    for a, b in zip(loaded.model.parameters(), ema, strict=True):
+        assert torch.equal(a, b)
+    noise = torch.randn(2, 16, ACTION_DIM)
+    assert torch.allclose(
+        loaded.predict_action_chunk(batch(), noise=noise), policy.eval().predict_action_chunk(batch(), noise=noise)
+    )
+
+
+def test_checkpoint_mismatches_fail_loudly(tmp_path):
+    DP3Policy(config(DP3Config)).save_pretrained(tmp_path / "dp3")
+    with pytest.raises(TypeError, match="dp3"):
+        AttentionDP3Policy.from_pretrained(tmp_path / "dp3")
+    with pytest.raises(CheckpointMismatchError, match="no attention branch"):
+        AttentionDP3Policy._load_as_safetensor(
+            AttentionDP3Policy(config()), str(tmp_path / "dp3" / "model.safetensors"), "cpu", False
+        )
+    AttentionDP3Policy(config(fields=["T"])).save_pretrained(tmp_path / "t_only")
+    with pytest.raises(CheckpointMismatchError, match="wrong shapes|missing"):
+        AttentionDP3Policy._load_as_safetensor(
+            AttentionDP3Policy(config()), str(tmp_path / "t_only" / "model.safetensors"), "cpu", False
+        )
+
+
+def test_saved_config_keeps_calibration_content_not_path(tmp_path):
+    calib_file = tmp_path / "cam.json"
+    make_calibration(160, 120).save(calib_file)
+    policy = AttentionDP3Policy(config(calibration=None, calibration_file=str(calib_file)))
+    policy.save_pretrained(tmp_path / "ckpt")
+    calib_file.unlink()
+    loaded = AttentionDP3Policy.from_pretrained(tmp_path / "ckpt")
+    assert loaded.config.calibration_file is None
+    assert loaded.config.calibration == make_calibration(160, 120).to_dict()
+
+
+def test_non_finite_state_is_rejected():
+    policy = AttentionDP3Policy(config()).eval()
+    obs = {k: v[:, -1] for k, v in batch(b=1).items() if k != "action"}
+    obs["observation.state"][0, 2] = float("nan")
+    with pytest.raises(ValueError, match="observation.state"):
+        policy.select_action(obs)
+    bad = batch()
+    bad["action"][0, 0, 0] = float("inf")
+    with pytest.raises(ValueError, match="action"):
+        policy.forward(bad)
+
+
+def test_bf16_inference_is_close_to_fp32():
+    policy = AttentionDP3Policy(config()).eval()
+    bf16 = AttentionDP3Policy(config(inference_dtype="bfloat16")).eval()
+    bf16.load_state_dict(policy.state_dict())
+    noise = torch.randn(2, 16, ACTION_DIM)
+    a, b = policy.predict_action_chunk(batch(), noise=noise), bf16.predict_action_chunk(batch(), noise=noise)
+    assert b.dtype == torch.float32 and torch.isfinite(b).all()
+    assert (a - b).abs().max() < 0.05
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(fields=["T", "X"]), "fields"),
+        (dict(fields=[]), "fields"),
+        (dict(fusion="middle"), "fusion"),
+        (dict(horizon=18), "divisible"),
+        (dict(n_action_steps=20), "n_action_steps"),
+        (dict(workspace_min=[0, 0, 0], workspace_max=[1, -1, 1]), "below"),
+        (dict(workspace_min=[0, 0]), "3 floats"),
+        (dict(target_points=1.5), "target_points"),
+        (dict(unet_preset="huge"), "unet_preset"),
+        (dict(camera="wrist"), "camera"),
+    ],
+)
+def test_config_validates_itself(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        config(**kwargs)
+
+
+def test_dp3_rejects_fields_and_features_are_checked():
+    with pytest.raises(ValueError, match="attention_dp3"):
+        DP3Config(fields=["T"], device="cpu")
+    cfg = config()
+    del cfg.input_features["observation.images.front_mask"]
+    with pytest.raises(ValueError, match="annotate"):
+        cfg.validate_features()
+    cfg = config()
+    cfg.input_features["observation.images.front_depth"] = PolicyFeature(FeatureType.VISUAL, (1, 480, 640))
+    with pytest.raises(ValueError, match="calibration"):
+        cfg.validate_features()
+    cfg = config(calibration=None)
+    with pytest.raises(ValueError, match="calibration_file"):
+        cfg.validate_features()

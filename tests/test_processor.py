@@ -1,0 +1,202 @@
+"""The observation step on rendered scenes with known geometry, and its handling of bad input."""
+
+import numpy as np
+import pytest
+import torch
+from lerobot.processor import PolicyProcessorPipeline, TransitionKey
+
+from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
+from lerobot_attention_dp3.processor_attention_dp3 import (
+    AttentionDP3ObservationProcessorStep,
+    EmptyPointCloudError,
+)
+from lerobot_attention_dp3.synthetic import CUBE_SIZE, Scene, make_calibration, render
+
+DEPTH = "observation.images.front_depth"
+MASK = "observation.images.front_mask"
+BOX_MIN, BOX_MAX = [0.0, -0.3, 0.002], [0.45, 0.3, 0.3]
+
+
+@pytest.fixture(scope="module")
+def calib():
+    return make_calibration(160, 120)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    centres = np.array([[0.22, 0.05, CUBE_SIZE / 2], [0.2, -0.08, CUBE_SIZE / 2]])
+    return Scene(centres, np.array([[153, 77, 153], [40, 160, 60]], dtype=np.uint8))
+
+
+@pytest.fixture(scope="module")
+def frame(scene, calib):
+    return render(scene, calib)
+
+
+def make_step(calib, **kwargs):
+    params = dict(camera="front", calibration=calib.to_dict(), workspace_min=BOX_MIN, workspace_max=BOX_MAX,
+                  num_points=256, cache_frames=0)
+    params.update(kwargs)
+    return AttentionDP3ObservationProcessorStep(**params)
+
+
+def rollout_obs(frame, batch=1):
+    depth = torch.from_numpy(frame["depth"].astype(np.int32)).to(torch.uint16).permute(2, 0, 1)
+    mask = torch.from_numpy(frame["mask"]).permute(2, 0, 1).float() / 255
+    return {DEPTH: depth.expand(batch, -1, -1, -1).clone(), MASK: mask.expand(batch, -1, -1, -1).clone()}
+
+
+def run(step, observation, action=None):
+    transition = {TransitionKey.OBSERVATION: observation, TransitionKey.ACTION: action}
+    return step(transition)[TransitionKey.OBSERVATION]
+
+
+def cube_distance(points: torch.Tensor, centre: np.ndarray) -> torch.Tensor:
+    """Chebyshev distance outside the cube (0 inside or on it), metres."""
+    return ((points - torch.tensor(centre, dtype=torch.float32)).abs() - CUBE_SIZE / 2).clamp(min=0).amax(-1)
+
+
+def test_points_lie_on_the_scene_and_fields_on_the_target(calib, scene, frame):
+    out = run(make_step(calib), rollout_obs(frame))
+    points, fields = out[OBS_POINT_CLOUD][0], out[OBS_ATTENTION_FIELDS][0]
+    assert points.shape == (256, 3) and fields.shape == (256, 3)
+    assert points.dtype == torch.float32 and fields.dtype == torch.float32
+    assert (points >= torch.tensor(BOX_MIN)).all() and (points <= torch.tensor(BOX_MAX)).all()
+    on_cube = [cube_distance(points, c) < 0.004 for c in scene.centres]
+    # Every point is on a cube: the table (z = 0) is cropped away by z_min = 2 mm. 1 mm depth
+    # quantisation and nearest-pixel rounding give a few mm of error.
+    assert (on_cube[0] | on_cube[1]).all()
+    target = fields[:, 0] == 1
+    assert target.any() and (~target).any()
+    assert (target <= on_cube[0]).all()  # mask-lifted points are on the target cube
+    assert (on_cube[0].float().mean() - target.float().mean()).abs() < 0.1  # and most target points are lifted
+    assert torch.equal(fields[:, 2], 1 - fields[:, 0])
+    assert (fields[:, 1] <= fields[:, 0]).all() and (fields[:, 1] >= 0).all() and fields[:, 1].max() <= 1
+    assert fields[target, 1].max() > 0.3
+
+
+def test_training_shapes_and_float_depth_equals_raw_depth(calib, frame):
+    step = make_step(calib)
+    raw = rollout_obs(frame)
+    expected = run(step, raw)
+    train = {
+        DEPTH: raw[DEPTH].float().unsqueeze(1).expand(2, 2, -1, -1, -1).clone(),  # (B, T, 1, h, w) in mm
+        MASK: raw[MASK].unsqueeze(1).expand(2, 2, -1, -1, -1).clone(),
+    }
+    out = run(step, train, action=torch.zeros(2, 16, 6))
+    assert out[OBS_POINT_CLOUD].shape == (2, 2, 256, 3)
+    assert out[OBS_ATTENTION_FIELDS].shape == (2, 2, 256, 3)
+    assert torch.equal(out[OBS_POINT_CLOUD][1, 1], expected[OBS_POINT_CLOUD][0])
+    in_metres = make_step(calib, dataset_depth_unit="m")
+    metres = {DEPTH: raw[DEPTH].float() / 1000, MASK: raw[MASK]}
+    assert torch.allclose(run(in_metres, metres)[OBS_POINT_CLOUD], expected[OBS_POINT_CLOUD], atol=1e-6)
+
+
+def test_wrong_depth_unit_is_detected(calib, frame):
+    raw = rollout_obs(frame)
+    with pytest.raises(ValueError, match="dataset_depth_unit"):
+        run(make_step(calib), {DEPTH: raw[DEPTH].float() / 1000, MASK: raw[MASK]})
+
+
+@pytest.mark.parametrize(
+    "depth, error, message",
+    [
+        (torch.zeros(1, 1, 10, 10, dtype=torch.uint16), ValueError, "expected"),
+        (torch.zeros(1, 96, 128, 1, dtype=torch.uint16), ValueError, "expected"),
+        (torch.zeros(1, 1, 96, 128, dtype=torch.uint8), TypeError, "uint16"),
+    ],
+)
+def test_bad_depth_tensors(calib, frame, depth, error, message):
+    with pytest.raises(error, match=message):
+        run(make_step(calib), {DEPTH: depth, MASK: rollout_obs(frame)[MASK]})
+
+
+def test_missing_keys_name_the_fix(calib, frame):
+    with pytest.raises(KeyError, match="use_depth"):
+        run(make_step(calib), {MASK: rollout_obs(frame)[MASK]})
+    with pytest.raises(KeyError, match="annotate"):
+        run(make_step(calib), {DEPTH: rollout_obs(frame)[DEPTH]})
+
+
+def test_bad_masks(calib, frame):
+    obs = rollout_obs(frame)
+    with pytest.raises(ValueError, match="colour image's size"):
+        run(make_step(calib), {DEPTH: obs[DEPTH], MASK: torch.zeros(1, 3, 96, 128)})
+    with pytest.raises(TypeError, match="dtype"):
+        run(make_step(calib), {DEPTH: obs[DEPTH], MASK: obs[MASK].to(torch.int32)})
+
+
+def test_empty_and_full_masks(calib, frame):
+    obs = rollout_obs(frame)
+    empty = run(make_step(calib), {DEPTH: obs[DEPTH], MASK: torch.zeros_like(obs[MASK])})[OBS_ATTENTION_FIELDS]
+    assert torch.equal(empty[0], torch.tensor([[0.0, 0.0, 1.0]]).expand(256, 3))
+    full = run(make_step(calib), {DEPTH: obs[DEPTH], MASK: torch.ones(1, 1, 120, 160, dtype=torch.bool)})
+    fields = full[OBS_ATTENTION_FIELDS][0]
+    assert torch.isfinite(fields).all()
+    assert (fields[:, 0] == 1).all() and (fields[:, 2] == 0).all()  # every cube point is seen by the colour camera
+    assert 0 < fields[:, 1].max() <= 1
+
+
+def test_all_invalid_depth_and_empty_crop(calib, frame):
+    obs = rollout_obs(frame)
+    step = make_step(calib)
+    blank = {DEPTH: torch.zeros_like(obs[DEPTH]), MASK: obs[MASK]}
+    with pytest.raises(EmptyPointCloudError, match="no valid depth pixel"):
+        run(step, {k: v.unsqueeze(1) for k, v in blank.items()}, action=torch.zeros(1, 16, 6))
+    with pytest.raises(EmptyPointCloudError, match="no valid depth pixel"):
+        run(step, blank)  # rollout, but no previous frame to fall back on
+    good = run(step, obs)
+    held = run(step, blank)  # rollout: the previous frame is reused and counted
+    assert torch.equal(held[OBS_POINT_CLOUD], good[OBS_POINT_CLOUD])
+    assert torch.equal(held[OBS_ATTENTION_FIELDS], good[OBS_ATTENTION_FIELDS])
+    assert step.empty_frames == 1
+    far_box = make_step(calib, workspace_min=[2.0, 2.0, 2.0], workspace_max=[3.0, 3.0, 3.0])
+    with pytest.raises(EmptyPointCloudError, match="none inside the workspace box"):
+        run(far_box, obs)
+
+
+def test_few_points_are_repeated_not_zero_padded(calib, frame):
+    obs = rollout_obs(frame)
+    step = make_step(calib, num_points=4096)
+    points = run(step, obs)[OBS_POINT_CLOUD][0]
+    assert points.shape == (4096, 3)
+    assert not (points == 0).all(dim=-1).any()
+    assert len(torch.unique(points, dim=0)) < 4096
+
+
+def test_target_points_reserve_samples_on_the_target(calib, frame):
+    obs = rollout_obs(frame)
+    plain = run(make_step(calib), obs)[OBS_ATTENTION_FIELDS][0, :, 0].sum()
+    reserved = run(make_step(calib, target_points=0.5), obs)[OBS_ATTENTION_FIELDS][0, :, 0].sum()
+    assert reserved >= 128 and reserved > plain
+
+
+def test_dp3_step_has_no_fields_and_needs_no_mask(calib, frame):
+    out = run(make_step(calib, use_mask=False), {DEPTH: rollout_obs(frame)[DEPTH]})
+    assert OBS_ATTENTION_FIELDS not in out and out[OBS_POINT_CLOUD].shape == (1, 256, 3)
+
+
+def test_cache_returns_identical_output(calib, frame):
+    step = make_step(calib, cache_frames=8)
+    obs = rollout_obs(frame)
+    first = run(step, {k: v.clone() for k, v in obs.items()})
+    assert len(step._cache) == 1
+    second = run(step, {k: v.clone() for k, v in obs.items()})
+    assert len(step._cache) == 1
+    assert torch.equal(first[OBS_POINT_CLOUD], second[OBS_POINT_CLOUD])
+
+
+def test_calibration_camera_must_match(calib):
+    with pytest.raises(ValueError, match="camera"):
+        make_step(calib, camera="wrist")
+
+
+def test_step_round_trips_through_a_saved_pipeline(calib, frame, tmp_path):
+    step = make_step(calib)
+    PolicyProcessorPipeline(steps=[step], name="policy_preprocessor").save_pretrained(tmp_path)
+    loaded = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="policy_preprocessor.json")
+    obs = rollout_obs(frame)
+    a = run(step, {k: v.clone() for k, v in obs.items()})
+    b = run(loaded.steps[0], {k: v.clone() for k, v in obs.items()})
+    assert torch.equal(a[OBS_POINT_CLOUD], b[OBS_POINT_CLOUD])
+    assert torch.equal(a[OBS_ATTENTION_FIELDS], b[OBS_ATTENTION_FIELDS])

@@ -399,6 +399,42 @@ class AttentionDP3Policy(PreTrainedPolicy):
         return model
 
 
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        """LeRobot's model card plus what a user must provide to run this checkpoint."""
+        card = super().generate_model_card(dataset_repo_id, model_type, license, tags, cfg=cfg, dataset_meta=dataset_meta)
+        card.text += "\n" + self.requirements_markdown(dataset_meta)
+        return card
+
+    def requirements_markdown(self, dataset_meta=None) -> str:
+        """Markdown: camera keys, calibration, crop box and prompt this checkpoint expects."""
+        c = self.config
+        calib = c.calibration or {}
+        color, depth = calib.get("color", {}), calib.get("depth", {})
+        tasks = [str(t) for t in dataset_meta.tasks.index] if dataset_meta is not None else []
+        lines = [
+            "## Running this policy",
+            "",
+            f"Install the plugin (`pip install lerobot_policy_attention_dp3`); this is a `{c.type}` policy.",
+            "",
+            f"- RGB-D camera `{c.camera}`: `{c.depth_key}` (uint16 raw depth, "
+            f"{depth.get('width')}x{depth.get('height')} at calibration time, unit {depth.get('unit_m')} m)"
+            + (f", `{c.rgb_key}` ({color.get('width')}x{color.get('height')})" if c.uses_attention else ""),
+            f"- `observation.state`: {c.robot_state_feature.shape[0] if c.robot_state_feature else '?'} values; "
+            f"`action`: {c.action_feature.shape[0] if c.action_feature else '?'} values",
+            "- The camera calibration is stored in this checkpoint (config.json and policy_preprocessor.json); "
+            "for another camera run `attention-dp3-recalibrate --checkpoint <this folder> --calibration-file <new.json>`.",
+            f"- Workspace crop (robot base frame, metres): min {list(c.workspace_min)}, max {list(c.workspace_max)}; "
+            f"{c.num_points} points",
+        ]
+        if c.uses_attention:
+            lines.append(
+                f"- Target mask `{c.mask_key}` from a segmenter, prompted with the task"
+                + (f" (trained on: {', '.join(repr(t) for t in tasks)})" if tasks else "")
+                + f"; fields {c.fields}, {c.fusion} fusion, {c.field_encoder} field encoder"
+            )
+        return "\n".join(lines) + "\n"
+
+
 class DP3Policy(AttentionDP3Policy):
     """DP3 (Ze et al., 2024) as a LeRobot policy: point cloud + state, no attention branch."""
 

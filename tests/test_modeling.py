@@ -237,3 +237,15 @@ def test_dp3_rejects_fields_and_features_are_checked():
     cfg = config(calibration=None)
     with pytest.raises(ValueError, match="calibration_file"):
         cfg.validate_features()
+
+
+def test_model_card_says_what_the_policy_needs(monkeypatch):
+    from huggingface_hub import ModelCard
+
+    monkeypatch.setattr(ModelCard, "validate", lambda self, *a, **k: None)  # validation calls the Hub
+    card = AttentionDP3Policy(config()).generate_model_card("local/x", "attention_dp3", None, None)
+    text = str(card)
+    assert "observation.images.front_depth" in text and "observation.images.front_mask" in text
+    assert "calibration is stored in this checkpoint" in text and "attention-dp3-recalibrate" in text
+    dp3_text = DP3Policy(config(DP3Config)).requirements_markdown()
+    assert "_mask" not in dp3_text and "`dp3` policy" in dp3_text

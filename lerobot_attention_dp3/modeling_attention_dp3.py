@@ -249,9 +249,9 @@ class AttentionDP3Policy(PreTrainedPolicy):
         self.model = AttentionDP3Model(config)
         # EMA of the weights (DP3: power 0.75, max 0.9999). The EMA copy is what inference uses and what
         # a checkpoint holds; diffusers' EMAModel (given no parameters of its own) supplies the decay.
+        # The first update has decay 0 (EMA = weights), so the copy is made then: a policy loaded for
+        # inference never holds two copies of the weights.
         self.ema_model: AttentionDP3Model | None = None
-        if config.use_ema:
-            self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
         self._ema_schedule = EMAModel([], decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power)
         self._ema_steps = 0
         # Derived inference weights (a bf16 U-Net), kept out of the module tree and the state dict.
@@ -344,10 +344,12 @@ class AttentionDP3Policy(PreTrainedPolicy):
 
     def update(self) -> None:
         """Called by ``lerobot-train`` after each optimizer step: advance the EMA weights."""
-        if self.ema_model is None:
+        if not self.config.use_ema:
             return
         self._ema_steps += 1
         decay = self._ema_schedule.get_decay(self._ema_steps)
+        if self.ema_model is None:
+            self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
         with torch.no_grad():
             ema, live = list(self.ema_model.parameters()), list(self.model.parameters())
             torch._foreach_lerp_(ema, live, 1.0 - decay)
@@ -372,7 +374,7 @@ class AttentionDP3Policy(PreTrainedPolicy):
 
     @classmethod
     def _load_as_safetensor(cls, model: AttentionDP3Policy, model_file: str, map_location: str, strict: bool):
-        """Load ``model.*`` weights into the model and its EMA copy; any missing or extra key is an error."""
+        """Load ``model.*`` weights (the saved EMA weights); any missing, extra or reshaped key is an error."""
         weights = load_file(model_file, device="cpu")
         expected = {"model." + k: v for k, v in model.model.state_dict().items()}
         missing = sorted(set(expected) - set(weights))
@@ -391,10 +393,7 @@ class AttentionDP3Policy(PreTrainedPolicy):
                 f"{len(missing)} missing (e.g. {missing[:3]}), {len(unexpected)} unexpected (e.g. {unexpected[:3]}), "
                 f"{len(wrong)} with wrong shapes (e.g. {wrong[:3]}). {hint}"
             )
-        state = {k[len("model.") :]: v for k, v in weights.items()}
-        model.model.load_state_dict(state, strict=True)
-        if model.ema_model is not None:
-            model.ema_model.load_state_dict(state, strict=True)
+        model.model.load_state_dict({k[len("model.") :]: v for k, v in weights.items()}, strict=True)
         model.to(map_location)
         return model
 

@@ -97,13 +97,13 @@ def test_fields_change_the_conditioning_but_dp3_ignores_them():
 def test_select_action_queue_samples_once_per_chunk():
     policy = AttentionDP3Policy(config()).eval()
     calls = []
-    original = policy.ema_model.generate_actions
+    original = policy.model.generate_actions
 
     def counting(*args, **kwargs):
         calls.append(1)
         return original(*args, **kwargs)
 
-    policy.ema_model.generate_actions = counting
+    policy.model.generate_actions = counting
     obs = {k: v[:, -1] for k, v in batch(b=1).items() if k != "action"}
     actions = [policy.select_action(obs) for _ in range(9)]
     assert len(calls) == 2 and all(a.shape == (1, ACTION_DIM) for a in actions)
@@ -117,8 +117,8 @@ def test_select_action_uses_the_executed_part_of_the_chunk():
     obs = {k: v[:, -1] for k, v in batch(b=1).items() if k != "action"}
     first = policy.select_action(obs, noise=noise)
     policy.reset()
-    trajectory = policy.ema_model.conditional_sample(
-        1, policy.ema_model._prepare_global_conditioning({k: v.unsqueeze(1).expand(-1, 2, *v.shape[1:]) for k, v in obs.items()}), noise
+    trajectory = policy.model.conditional_sample(
+        1, policy.model._prepare_global_conditioning({k: v.unsqueeze(1).expand(-1, 2, *v.shape[1:]) for k, v in obs.items()}), noise
     )
     assert torch.allclose(first, trajectory[:, 1])  # index n_obs_steps - 1
 
@@ -131,8 +131,9 @@ def test_same_noise_same_actions():
 
 def test_ema_follows_dp3_schedule_and_is_what_gets_saved(tmp_path):
     policy = AttentionDP3Policy(config())
+    assert policy.ema_model is None  # made at the first update, where the decay is 0
     optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
-    before = [p.clone() for p in policy.ema_model.parameters()]
+    before = [p.clone() for p in policy.model.parameters()]
     for _ in range(3):
         loss, _ = policy.forward(batch())
         optimizer.zero_grad()

@@ -157,6 +157,9 @@ class AttentionDP3Model(nn.Module):
         # the box it was trained with even when a user crops differently at rollout.
         self.register_buffer("workspace_min", torch.tensor(config.workspace_min, dtype=torch.float32))
         self.register_buffer("workspace_max", torch.tensor(config.workspace_max, dtype=torch.float32))
+        # Number of EMA updates behind these weights: saved with them, so a resumed run continues the
+        # EMA warm-up schedule instead of restarting it.
+        self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
 
     def _prepare_global_conditioning(self, batch: dict[str, Tensor]) -> Tensor:
         """``(B, n_obs_steps * cond_per_step)`` from the last ``n_obs_steps`` observation frames."""
@@ -253,7 +256,6 @@ class AttentionDP3Policy(PreTrainedPolicy):
         # inference never holds two copies of the weights.
         self.ema_model: AttentionDP3Model | None = None
         self._ema_schedule = EMAModel([], decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power)
-        self._ema_steps = 0
         # Derived inference weights (a bf16 U-Net), kept out of the module tree and the state dict.
         self._inference_cache: dict[str, nn.Module] = {}
         self.reset()
@@ -346,13 +348,14 @@ class AttentionDP3Policy(PreTrainedPolicy):
         """Called by ``lerobot-train`` after each optimizer step: advance the EMA weights."""
         if not self.config.use_ema:
             return
-        self._ema_steps += 1
-        decay = self._ema_schedule.get_decay(self._ema_steps)
+        self.model.ema_updates += 1
+        decay = self._ema_schedule.get_decay(int(self.model.ema_updates))
         if self.ema_model is None:
             self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
         with torch.no_grad():
             ema, live = list(self.ema_model.parameters()), list(self.model.parameters())
             torch._foreach_lerp_(ema, live, 1.0 - decay)
+            self.ema_model.ema_updates.copy_(self.model.ema_updates)
         self._inference_cache.clear()
 
     def _apply(self, fn, *args, **kwargs):
@@ -375,11 +378,22 @@ class AttentionDP3Policy(PreTrainedPolicy):
     @classmethod
     def _load_as_safetensor(cls, model: AttentionDP3Policy, model_file: str, map_location: str, strict: bool):
         """Load ``model.*`` weights (the saved EMA weights); any missing, extra or reshaped key is an error."""
-        weights = load_file(model_file, device="cpu")
+        try:
+            weights = load_file(model_file, device="cpu")
+        except Exception as e:  # safetensors raises its own error types for truncated or corrupt files
+            raise CheckpointMismatchError(
+                f"{model_file} cannot be read ({e}). The file is truncated or corrupt: download or copy the "
+                "checkpoint again."
+            ) from e
         expected = {"model." + k: v for k, v in model.model.state_dict().items()}
         missing = sorted(set(expected) - set(weights))
         unexpected = sorted(set(weights) - set(expected))
-        wrong = sorted(k for k in set(expected) & set(weights) if expected[k].shape != weights[k].shape)
+        wrong = sorted(
+            k
+            for k in set(expected) & set(weights)
+            if expected[k].shape != weights[k].shape
+            or expected[k].dtype.is_floating_point != weights[k].dtype.is_floating_point
+        )
         if missing or unexpected or wrong:
             hint = "The checkpoint was trained with a different configuration."
             if any(k.startswith("model.field_encoder.") for k in missing) and not any(
@@ -391,7 +405,7 @@ class AttentionDP3Policy(PreTrainedPolicy):
             raise CheckpointMismatchError(
                 f"{model_file} does not match a {model.name} policy built from its config: "
                 f"{len(missing)} missing (e.g. {missing[:3]}), {len(unexpected)} unexpected (e.g. {unexpected[:3]}), "
-                f"{len(wrong)} with wrong shapes (e.g. {wrong[:3]}). {hint}"
+                f"{len(wrong)} with wrong shapes or dtypes (e.g. {wrong[:3]}). {hint}"
             )
         model.model.load_state_dict({k[len("model.") :]: v for k, v in weights.items()}, strict=True)
         model.to(map_location)

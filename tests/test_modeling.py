@@ -143,6 +143,7 @@ def test_ema_follows_dp3_schedule_and_is_what_gets_saved(tmp_path):
     # diffusers' warm-up decay: 1 - (1 + step)^-0.75 with step = updates - 1: 0 for the first update
     assert policy._ema_schedule.get_decay(1) == 0.0
     assert policy._ema_schedule.get_decay(3) == pytest.approx(1 - 3 ** -0.75)
+    assert int(policy.ema_model.ema_updates) == 3
     live, ema = list(policy.model.parameters()), list(policy.ema_model.parameters())
     assert not all(torch.equal(a, b) for a, b in zip(live, ema))
     assert not all(torch.equal(a, b) for a, b in zip(before, ema))
@@ -150,6 +151,7 @@ def test_ema_follows_dp3_schedule_and_is_what_gets_saved(tmp_path):
     loaded = AttentionDP3Policy.from_pretrained(tmp_path)
     for a, b in zip(loaded.model.parameters(), ema, strict=True):
         assert torch.equal(a, b)
+    assert int(loaded.model.ema_updates) == 3  # a resumed run continues the EMA schedule
     noise = torch.randn(2, 16, ACTION_DIM)
     assert torch.allclose(
         loaded.predict_action_chunk(batch(), noise=noise), policy.eval().predict_action_chunk(batch(), noise=noise)

@@ -1,0 +1,114 @@
+"""Policy latency and memory: dp3 vs attention_dp3 at the same U-Net, fp32 vs bf16, and the CPU floor.
+
+Each configuration runs in its own subprocess (clean peak-memory figures). For each it prints the median
+latency of a chunk-producing ``select_action`` call (batch 1, preprocessed observation, 10 DDIM steps)
+and the process's peak resident memory. For the default U-Net it also measures this machine's memory
+read bandwidth and the floor it implies (fp32 weights streamed once per denoising step), and the action
+difference bf16 inference causes for the same noise.
+
+    python benchmarks/bench_policy.py [--presets dp3 small] [--device cuda] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+import numpy as np
+import torch
+
+
+def read_bandwidth_gbs(size_mb: int = 1024, repeats: int = 5) -> float:
+    """Memory read bandwidth measured with a large numpy reduction, GB/s."""
+    a = np.ones(size_mb * 2**20 // 8)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        a.sum()
+        best = min(best, time.perf_counter() - start)
+    return a.nbytes / best / 1e9
+
+
+def measure(policy_type: str, preset: str, dtype: str, device: str, repeats: int) -> dict:
+    sys.path.insert(0, "tests")
+    from test_modeling import ACTION_DIM, batch, config
+
+    from lerobot_attention_dp3 import AttentionDP3Config, AttentionDP3Policy, DP3Config, DP3Policy
+
+    cfg_cls, policy_cls = (DP3Config, DP3Policy) if policy_type == "dp3" else (AttentionDP3Config, AttentionDP3Policy)
+    torch.manual_seed(0)
+    policy = policy_cls(config(cfg_cls, unet_preset=preset, inference_dtype=dtype, num_points=1024, device=device))
+    policy = policy.to(device).eval()
+    obs = {k: v[:1, -1].to(device) for k, v in batch(b=1).items() if k != "action"}
+    noise = torch.randn(1, 16, ACTION_DIM, generator=torch.Generator().manual_seed(1)).to(device)
+    times = []
+    for i in range(repeats + 1):
+        policy.reset()
+        if device == "cuda":
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        action = policy.select_action(obs, noise=noise)
+        if device == "cuda":
+            torch.cuda.synchronize()
+        if i:
+            times.append(time.perf_counter() - start)
+    chunk = policy.predict_action_chunk(obs, noise=noise).cpu()
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if device == "cuda":
+        peak = torch.cuda.max_memory_allocated() / 2**20
+    return {
+        "policy": policy_type, "preset": preset, "dtype": dtype, "device": device,
+        "params_m": sum(p.numel() for p in policy.model.parameters()) / 1e6,
+        "latency_s": statistics.median(times), "peak_mb": peak, "chunk": chunk.tolist(), "action": action.tolist(),
+    }
+
+
+def run_subprocess(args: list[str]) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", *args], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--presets", nargs="+", default=["dp3", "small"])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--child", nargs=4, metavar=("TYPE", "PRESET", "DTYPE", "DEVICE"))
+    args = parser.parse_args()
+    if args.child:
+        print(json.dumps(measure(*args.child, repeats=args.repeats)))
+        return
+    mem = "peak GPU MB" if args.device == "cuda" else "peak RSS MB"
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}")
+    for preset in args.presets:
+        runs = {}
+        for policy_type in ("dp3", "attention_dp3"):
+            for dtype in ("float32", "bfloat16"):
+                r = run_subprocess([policy_type, preset, dtype, args.device, "--repeats", str(args.repeats)])
+                runs[policy_type, dtype] = r
+                print(f"{preset:6s} {policy_type:14s} {dtype:9s} {r['params_m']:8.2f} M params  "
+                      f"chunk {r['latency_s']:.3f} s  {mem} {r['peak_mb']:.0f}")
+        base, attn = runs["dp3", "float32"], runs["attention_dp3", "float32"]
+        print(f"{preset}: attention branch +{(attn['latency_s'] / base['latency_s'] - 1) * 100:.1f} % latency, "
+              f"+{attn['peak_mb'] - base['peak_mb']:.0f} MB peak memory, +{attn['params_m'] - base['params_m']:.2f} M params")
+        for policy_type in ("dp3", "attention_dp3"):
+            fp32, bf16 = runs[policy_type, "float32"], runs[policy_type, "bfloat16"]
+            diff = np.abs(np.array(fp32["chunk"]) - np.array(bf16["chunk"]))
+            print(f"{preset}: {policy_type} bf16 {bf16['latency_s']:.3f} s vs fp32 {fp32['latency_s']:.3f} s "
+                  f"({fp32['latency_s'] / bf16['latency_s']:.2f}x); normalised action difference max {diff.max():.4f}, "
+                  f"mean {diff.mean():.4f}")
+        if preset == "dp3" and args.device == "cpu":
+            gbs = read_bandwidth_gbs()
+            weights_gb = base["params_m"] * 1e6 * 4 / 1e9
+            floor = weights_gb / gbs * 10
+            print(f"read bandwidth {gbs:.1f} GB/s; fp32 weights {weights_gb:.2f} GB -> floor {floor:.3f} s per 10-step chunk")
+    print(f"(run at {time.strftime('%Y-%m-%d %H:%M')}, max RSS of this parent {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024} MB)")
+
+
+if __name__ == "__main__":
+    main()

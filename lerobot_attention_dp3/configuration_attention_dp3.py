@@ -56,6 +56,12 @@ class AttentionDP3Config(PreTrainedConfig):
             the lifted target mask (in clutter only ~1 % of FPS samples land on a small target).
         point_cloud_cache_frames: CPU cache of preprocessed frames (repeated epochs pay once).
 
+    Target mask (ignored by ``dp3``):
+        mask_source: ``observation`` (the dataset's ``..._mask`` key, or a simulator's ground truth),
+            ``grounded_sam2`` / ``hsv`` (segment the RGB image in the preprocessor; options in
+            ``segmenter``, e.g. ``{"detector": DIR, "sam": DIR, "local_files_only": true}``) or ``none``.
+        prompt: text prompt for ``grounded_sam2``; defaults to the task string.
+
     Attention branch (ignored by ``dp3``):
         fields: subset of ``T`` (targetness), ``I`` (intra-target saliency), ``B`` (backgroundness).
         fusion: ``late`` (one encoder per field, fused by an MLP: the paper's design), ``shared`` (one
@@ -91,6 +97,11 @@ class AttentionDP3Config(PreTrainedConfig):
     max_fps_input_points: int = 16384
     target_points: float = 0.0
     point_cloud_cache_frames: int = 20000
+
+    # Target mask: "observation" (in the dataset / from the simulator), "grounded_sam2", "hsv" or "none"
+    mask_source: str = "observation"
+    segmenter: dict[str, Any] = field(default_factory=dict)
+    prompt: str | None = None
 
     # Attention branch
     fields: list[str] = field(default_factory=lambda: ["T", "I", "B"])
@@ -211,6 +222,10 @@ class AttentionDP3Config(PreTrainedConfig):
                 raise ValueError(f"fusion={self.fusion!r}: choose one of {FUSIONS}.")
             if self.field_encoder not in FIELD_ENCODERS:
                 raise ValueError(f"field_encoder={self.field_encoder!r}: choose one of {FIELD_ENCODERS}.")
+            if self.mask_source not in ("observation", "grounded_sam2", "hsv", "none"):
+                raise ValueError(
+                    f"mask_source={self.mask_source!r}: choose observation, grounded_sam2, hsv or none."
+                )
             if self.fusion == "early" and self.field_encoder != "scalar":
                 raise ValueError("field_encoder='geometric' needs fusion 'late' or 'shared' (early has no field encoder).")
 
@@ -233,7 +248,9 @@ class AttentionDP3Config(PreTrainedConfig):
             raise ValueError(f"The policy needs an '{ACTION}' output feature; the dataset has none.")
         if OBS_STATE not in features:
             raise ValueError(f"The policy needs '{OBS_STATE}' (robot joint state); the dataset has none.")
-        needed = [self.depth_key] + ([self.mask_key] if self.uses_attention else [])
+        needed = [self.depth_key]
+        if self.uses_attention:
+            needed.append(self.mask_key if self.mask_source == "observation" else self.rgb_key)
         for key in needed:
             if key not in features:
                 hint = (
@@ -248,7 +265,7 @@ class AttentionDP3Config(PreTrainedConfig):
             )
         calib = CameraCalibration.from_dict(self.calibration, source="in the policy config")
         for key, stream in [(self.depth_key, calib.depth)] + (
-            [(self.mask_key, calib.color)] if self.uses_attention else []
+            [(needed[1], calib.color)] if self.uses_attention else []
         ):
             shape = tuple(features[key].shape)
             if shape[-2:] != (stream.height, stream.width):

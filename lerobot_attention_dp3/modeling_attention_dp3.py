@@ -435,7 +435,7 @@ class AttentionDP3Policy(PreTrainedPolicy):
             f"- `observation.state`: {c.robot_state_feature.shape[0] if c.robot_state_feature else '?'} values; "
             f"`action`: {c.action_feature.shape[0] if c.action_feature else '?'} values",
             "- The camera calibration is stored in this checkpoint (config.json and policy_preprocessor.json); "
-            "for another camera run `attention-dp3-recalibrate --checkpoint <this folder> --calibration-file <new.json>`.",
+            "for another camera or an online segmenter run `attention-dp3-configure --checkpoint <this folder> --calibration-file <new.json> --mask-source grounded_sam2`.",
             f"- Workspace crop (robot base frame, metres): min {list(c.workspace_min)}, max {list(c.workspace_max)}; "
             f"{c.num_points} points",
         ]

@@ -1,9 +1,10 @@
 """Pre/post-processing pipelines of the ``attention_dp3`` and ``dp3`` policies.
 
-The preprocessor is LeRobot's default pipeline with one step of ours between the device move and the
+The preprocessor is LeRobot's default pipeline with two steps of ours between the device move and the
 normalizer (depth must be turned into metres before any normalization touches it)::
 
-    rename -> add batch dim -> device -> attention_dp3_observation_processor -> normalizer
+    rename -> add batch dim -> device -> attention_dp3_segmentation_processor
+           -> attention_dp3_observation_processor -> normalizer
 
 The same pipeline runs in training (float depth in the dataset's unit, ``(B, T, 1, H, W)``), in
 evaluation and on the robot (uint16 raw depth, ``(B, 1, H, W)``): there is one preprocessing path.
@@ -38,6 +39,7 @@ from .configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD, 
 logger = logging.getLogger(__name__)
 
 DEPTH_UNITS_M = {"mm": 0.001, "m": 1.0}
+MASK_SOURCES = ("observation", "grounded_sam2", "hsv", "none")
 
 
 class EmptyPointCloudError(ValueError):
@@ -332,12 +334,118 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         self._last = None
 
 
+@dataclass
+@ProcessorStepRegistry.register(name="attention_dp3_segmentation_processor")
+class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
+    """Writes ``observation.images.<camera>_mask`` from a segmenter, or leaves the observation's mask.
+
+    ``mask_source``: ``observation`` (the mask comes with the observation: an annotated dataset or a
+    simulator's ground truth; the step does nothing), ``grounded_sam2`` or ``hsv`` (segment the RGB image
+    ``observation.images.<camera>``; ``segmenter`` holds the segmenter's options, see
+    :func:`lerobot_attention_dp3.segmentation.make_segmenter`), or ``none`` (empty masks: all-background
+    fields). The text prompt is ``prompt`` or else the batch's task string.
+
+    At rollout the policy consumes observations only on the tick it samples a chunk and the
+    ``n_obs_steps - 1`` ticks before, so segmentation runs on those ticks only (twice per chunk with
+    DP3's settings) and other ticks reuse the last mask. A failed or empty segmentation gives an empty
+    mask (all-background fields), counted in ``failures``; the robot keeps going.
+    """
+
+    camera: str = "front"
+    mask_source: str = "observation"
+    segmenter: dict[str, Any] = field(default_factory=dict)
+    prompt: str | None = None
+    n_obs_steps: int = 2
+    n_action_steps: int = 8
+
+    def __post_init__(self):
+        if self.mask_source not in MASK_SOURCES:
+            raise ValueError(f"mask_source={self.mask_source!r}: choose one of {MASK_SOURCES}.")
+        self.rgb_key = f"observation.images.{self.camera}"
+        self.mask_key = f"observation.images.{self.camera}_mask"
+        self._segmenter = None
+        if self.mask_source != "observation":
+            from .segmentation import make_segmenter
+
+            self._segmenter = make_segmenter(self.mask_source, **self.segmenter)
+        self.reset()
+
+    @property
+    def failures(self) -> int:
+        """Images for which the segmenter found nothing or raised."""
+        return 0 if self._segmenter is None else self._segmenter.failures
+
+    def get_config(self) -> dict[str, Any]:
+        return {
+            "camera": self.camera,
+            "mask_source": self.mask_source,
+            "segmenter": dict(self.segmenter),
+            "prompt": self.prompt,
+            "n_obs_steps": self.n_obs_steps,
+            "n_action_steps": self.n_action_steps,
+        }
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
+
+    def reset(self) -> None:
+        self._tick = 0
+        self._mask: Tensor | None = None
+
+    def _consumed(self, tick: int) -> bool:
+        phase = tick % self.n_action_steps
+        return phase == 0 or phase > self.n_action_steps - self.n_obs_steps
+
+    def _prompts(self, count: int) -> list[str]:
+        if self.mask_source != "grounded_sam2":
+            return [""] * count  # colour and empty segmenters take no prompt
+        if self.prompt:
+            return [self.prompt] * count
+        task = (self._current_transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}).get("task")
+        if isinstance(task, str):
+            return [task] * count
+        if isinstance(task, (list, tuple)) and len(task) == count:
+            return [str(t) for t in task]
+        raise ValueError(
+            f"mask_source={self.mask_source!r} needs a text prompt: set --policy.prompt or pass the task "
+            "(lerobot-rollout --task=...)."
+        )
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        if self._segmenter is None:
+            return observation
+        if self.rgb_key not in observation:
+            raise KeyError(f"mask_source={self.mask_source!r} segments '{self.rgb_key}', which the observation lacks.")
+        rgb = torch.as_tensor(observation[self.rgb_key])
+        training = self._current_transition.get(TransitionKey.ACTION) is not None
+        if training or self._mask is None or self._consumed(self._tick) or self._mask.shape[0] != rgb.shape[0]:
+            frames = rgb.reshape(-1, *rgb.shape[-3:])
+            prompts = self._prompts(rgb.shape[0])
+            per_frame = [p for p in prompts for _ in range(frames.shape[0] // len(prompts))]
+            masks = torch.from_numpy(self._segmenter.segment(frames, per_frame)).to(rgb.device)
+            self._mask = masks.reshape(*rgb.shape[:-3], 1, *rgb.shape[-2:])
+        if not training:
+            self._tick += 1
+        observation[self.mask_key] = self._mask
+        return observation
+
+
 def make_attention_dp3_pre_post_processors(
     config: AttentionDP3Config,
     dataset_stats: dict[str, dict[str, Tensor]] | None = None,
 ) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
     """The ``attention_dp3`` pipelines: LeRobot's default steps with the observation step before the normalizer."""
     steps = make_default_policy_processor_steps(config, dataset_stats)
+    segmentation_step = AttentionDP3SegmentationProcessorStep(
+        camera=config.camera,
+        mask_source=config.mask_source if config.uses_attention else "observation",
+        segmenter=dict(config.segmenter),
+        prompt=config.prompt,
+        n_obs_steps=config.n_obs_steps,
+        n_action_steps=config.n_action_steps,
+    )
     observation_step = AttentionDP3ObservationProcessorStep(
         camera=config.camera,
         calibration=config.calibration,
@@ -352,7 +460,14 @@ def make_attention_dp3_pre_post_processors(
         cache_frames=config.point_cloud_cache_frames,
     )
     return make_policy_processor_pipelines(
-        input_steps=[steps.rename_observations, steps.add_batch_dim, steps.to_device, observation_step, steps.normalize],
+        input_steps=[
+            steps.rename_observations,
+            steps.add_batch_dim,
+            steps.to_device,
+            segmentation_step,
+            observation_step,
+            steps.normalize,
+        ],
         output_steps=[steps.unnormalize, steps.to_cpu],
     )
 

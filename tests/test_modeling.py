@@ -197,6 +197,7 @@ def test_non_finite_state_is_rejected():
 
 
 def test_bf16_inference_is_close_to_fp32():
+    torch.manual_seed(0)
     policy = AttentionDP3Policy(config()).eval()
     bf16 = AttentionDP3Policy(config(inference_dtype="bfloat16")).eval()
     bf16.load_state_dict(policy.state_dict())
@@ -249,6 +250,6 @@ def test_model_card_says_what_the_policy_needs(monkeypatch):
     card = AttentionDP3Policy(config()).generate_model_card("local/x", "attention_dp3", None, None)
     text = str(card)
     assert "observation.images.front_depth" in text and "observation.images.front_mask" in text
-    assert "calibration is stored in this checkpoint" in text and "attention-dp3-recalibrate" in text
+    assert "calibration is stored in this checkpoint" in text and "attention-dp3-configure" in text
     dp3_text = DP3Policy(config(DP3Config)).requirements_markdown()
     assert "_mask" not in dp3_text and "`dp3` policy" in dp3_text

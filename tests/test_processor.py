@@ -200,3 +200,73 @@ def test_step_round_trips_through_a_saved_pipeline(calib, frame, tmp_path):
     b = run(loaded.steps[0], {k: v.clone() for k, v in obs.items()})
     assert torch.equal(a[OBS_POINT_CLOUD], b[OBS_POINT_CLOUD])
     assert torch.equal(a[OBS_ATTENTION_FIELDS], b[OBS_ATTENTION_FIELDS])
+
+
+def segmentation_step(**kwargs):
+    from lerobot_attention_dp3.processor_attention_dp3 import AttentionDP3SegmentationProcessorStep
+
+    return AttentionDP3SegmentationProcessorStep(**{"camera": "front", **kwargs})
+
+
+def rgb_obs(frame, batch=1):
+    rgb = torch.from_numpy(frame["rgb"]).permute(2, 0, 1).float() / 255
+    return {"observation.images.front": rgb.expand(batch, -1, -1, -1).clone()}
+
+
+def test_observation_mask_source_passes_the_mask_through(frame):
+    obs = {**rgb_obs(frame), MASK: rollout_obs(frame)[MASK]}
+    assert run(segmentation_step(), dict(obs))[MASK] is obs[MASK]
+
+
+def test_hsv_mask_source_segments_the_target(frame):
+    step = segmentation_step(mask_source="hsv", segmenter={"hue": [285, 315], "saturation": [0.3, 1.0]})
+    mask = run(step, rgb_obs(frame))[MASK]
+    truth = torch.from_numpy(frame["mask"][..., 0] > 0)
+    assert mask.shape == (1, 1, 120, 160) and mask.dtype == torch.bool
+    iou = (mask[0, 0] & truth).sum() / (mask[0, 0] | truth).sum()
+    assert iou > 0.9
+
+
+def test_segmentation_runs_only_on_the_ticks_the_policy_consumes(frame):
+    step = segmentation_step(mask_source="none", n_obs_steps=2, n_action_steps=8)
+    calls = []
+    original = step._segmenter.segment
+    step._segmenter.segment = lambda *a, **k: calls.append(1) or original(*a, **k)
+    ticks = []
+    for tick in range(17):
+        before = len(calls)
+        run(step, rgb_obs(frame))
+        if len(calls) > before:
+            ticks.append(tick)
+    # chunks are sampled on ticks 0, 8, 16 from the frames of ticks (0, 0), (7, 8), (15, 16)
+    assert ticks == [0, 7, 8, 15, 16]
+    step.reset()
+    run(step, rgb_obs(frame))
+    assert len(calls) == 6
+
+
+def test_none_mask_source_gives_all_background_fields(calib, frame):
+    masks = run(segmentation_step(mask_source="none"), {**rgb_obs(frame), **{DEPTH: rollout_obs(frame)[DEPTH]}})
+    fields = run(make_step(calib), masks)[OBS_ATTENTION_FIELDS][0]
+    assert torch.equal(fields, torch.tensor([[0.0, 0.0, 1.0]]).expand(256, 3))
+
+
+def test_segmenter_needs_a_prompt_or_task(frame, tmp_path):
+    from lerobot_attention_dp3.segmentation import save_tiny_grounded_sam2
+
+    detector, sam = save_tiny_grounded_sam2(tmp_path)
+    step = segmentation_step(mask_source="grounded_sam2", segmenter={"detector": str(detector), "sam": str(sam)})
+    with pytest.raises(ValueError, match="prompt"):
+        run(step, rgb_obs(frame))
+    transition = {
+        TransitionKey.OBSERVATION: rgb_obs(frame),
+        TransitionKey.ACTION: None,
+        TransitionKey.COMPLEMENTARY_DATA: {"task": ["pick up the magenta cube"]},
+    }
+    mask = step(transition)[TransitionKey.OBSERVATION][MASK]
+    assert mask.shape == (1, 1, 120, 160) and mask.dtype == torch.bool
+
+
+def test_unknown_mask_source_is_rejected():
+    with pytest.raises(ValueError, match="mask_source"):
+        segmentation_step(mask_source="magic")

@@ -234,16 +234,18 @@ def check_checkpoint(pretrained: Path, policy_type: str, calibration: dict) -> d
     torch.testing.assert_close(weights["model.workspace_min"], torch.tensor(WORKSPACE_MIN))
     torch.testing.assert_close(weights["model.workspace_max"], torch.tensor(WORKSPACE_MAX))
 
-    # The preprocessor: the observation step after the device move and before the normalizer.
+    # The preprocessor: the segmentation and observation steps after the device move, before the normalizer.
     pre = json.loads((pretrained / "policy_preprocessor.json").read_text())
     names = [step["registry_name"] for step in pre["steps"]]
     assert names == [
         "rename_observations_processor",
         "to_batch_processor",
         "device_processor",
+        "attention_dp3_segmentation_processor",
         "attention_dp3_observation_processor",
         "normalizer_processor",
     ], names
+    assert pre["steps"][3]["config"]["mask_source"] == "observation"
     step_config = pre["steps"][names.index("attention_dp3_observation_processor")]["config"]
     assert step_config["use_mask"] is (policy_type == "attention_dp3")
     assert step_config.get("calibration_file") is None

@@ -1,0 +1,49 @@
+"""Reconfiguring a checkpoint: both stored copies change consistently and the policy still loads."""
+
+import json
+
+import numpy as np
+import pytest
+
+from lerobot_attention_dp3 import AttentionDP3Policy
+from lerobot_attention_dp3.processor_attention_dp3 import make_attention_dp3_pre_post_processors
+from lerobot_attention_dp3.configure import configure_checkpoint
+from lerobot_attention_dp3.synthetic import make_calibration
+from tests.test_modeling import config
+
+
+def test_new_calibration_rewrites_config_and_preprocessor(tmp_path):
+    cfg = config()
+    policy = AttentionDP3Policy(cfg)
+    policy.save_pretrained(tmp_path / "ckpt")
+    pre, _ = make_attention_dp3_pre_post_processors(cfg)
+    pre.save_pretrained(tmp_path / "ckpt")
+    new = make_calibration(320, 240)
+    new.T_base_color[0, 3] += 0.1
+    new.save(tmp_path / "new.json")
+    out = configure_checkpoint(tmp_path / "ckpt", tmp_path / "out", calibration_file=tmp_path / "new.json")
+    saved = json.loads((out / "config.json").read_text())["calibration"]
+    steps = json.loads((out / "policy_preprocessor.json").read_text())["steps"]
+    (step,) = [s["config"]["calibration"] for s in steps if s["registry_name"] == "attention_dp3_observation_processor"]
+    assert saved == step == new.to_dict()
+    assert np.allclose(json.loads((tmp_path / "ckpt" / "config.json").read_text())["calibration"]["T_base_color"],
+                       make_calibration(160, 120).T_base_color)  # the source is untouched
+    assert AttentionDP3Policy.from_pretrained(out).config.calibration["color"]["width"] == 320
+    wrong = make_calibration(160, 120, camera="wrist")
+    wrong.save(tmp_path / "wrist.json")
+    with pytest.raises(ValueError, match="camera"):
+        configure_checkpoint(tmp_path / "ckpt", tmp_path / "out2", calibration_file=tmp_path / "wrist.json")
+
+
+def test_mask_source_switch_builds_the_segmenter(tmp_path):
+    cfg = config()
+    AttentionDP3Policy(cfg).save_pretrained(tmp_path / "ckpt")
+    make_attention_dp3_pre_post_processors(cfg)[0].save_pretrained(tmp_path / "ckpt")
+    out = configure_checkpoint(tmp_path / "ckpt", tmp_path / "hsv", mask_source="hsv", segmenter={"color": "purple"})
+    steps = json.loads((out / "policy_preprocessor.json").read_text())["steps"]
+    (seg,) = [s["config"] for s in steps if s["registry_name"] == "attention_dp3_segmentation_processor"]
+    assert seg["mask_source"] == "hsv" and seg["segmenter"] == {"color": "purple"}
+    assert AttentionDP3Policy.from_pretrained(out).config.mask_source == "hsv"
+    with pytest.raises(ValueError, match="colour|color"):
+        configure_checkpoint(tmp_path / "ckpt", tmp_path / "bad", mask_source="hsv", segmenter={"color": "chartreuse"})
+    assert not (tmp_path / "bad").exists()

@@ -1,0 +1,246 @@
+"""The clutter benchmark: DP3 vs Attention-DP3 success against the number of distractors, on the SO-101 sim.
+
+One command records scripted demonstrations, trains every policy variant on them with ``lerobot-train``
+(same data, seed and steps), evaluates each at distractor levels 0..5 on fixed evaluation seeds (the
+same initial states for every policy) under each mask condition, and writes:
+
+- ``results.json``: success counts and rates with Wilson 95 % confidence intervals per level;
+- ``results.md``: the same as a markdown table;
+- ``clutter.png``: success rate against distractor count (the paper's clutter figure).
+
+Every stage is resumable: the dataset, each training run (``lerobot-train --resume``) and each
+evaluation are kept in ``--output`` and skipped when complete.
+
+    python -m lerobot_attention_dp3.sim.benchmark --output outputs/clutter            # DP3 vs Attention-DP3
+    python -m lerobot_attention_dp3.sim.benchmark --output outputs/clutter \\
+        --variants dp3 attention_dp3 attn_geometric attn_target_points --masks gt hsv dropout:0.5
+
+Variants: ``dp3``, ``attention_dp3`` and the ablations ``attn_T``, ``attn_I``, ``attn_B``, ``attn_TI``,
+``attn_TB``, ``attn_IB`` (field subsets), ``attn_shared``, ``attn_early`` (fusion) and our extensions
+``attn_geometric`` (field encoders see xyz), ``attn_target_points`` (25 % of the points on the target).
+Masks at evaluation: ``gt`` (segmentation rendering), ``hsv`` (colour segmenter), ``dropout:P``
+(ground truth emptied with probability P, as in the paper's robustness study). Policies train on
+ground-truth masks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+VARIANTS: dict[str, list[str]] = {
+    "dp3": ["--policy.type=dp3"],
+    "attention_dp3": ["--policy.type=attention_dp3"],
+    "attn_geometric": ["--policy.type=attention_dp3", "--policy.field_encoder=geometric"],
+    "attn_target_points": ["--policy.type=attention_dp3", "--policy.target_points=0.25"],
+    "attn_shared": ["--policy.type=attention_dp3", "--policy.fusion=shared"],
+    "attn_early": ["--policy.type=attention_dp3", "--policy.fusion=early"],
+    **{
+        f"attn_{fields}": ["--policy.type=attention_dp3", f"--policy.fields=[{','.join(fields)}]"]
+        for fields in ("T", "I", "B", "TI", "TB", "IB")
+    },
+}
+WORKSPACE_MIN = [0.0, -0.3, 0.005]
+WORKSPACE_MAX = [0.45, 0.3, 0.35]
+# Colour thresholds of the magenta cube under the simulator's lighting (IoU 0.99 against ground truth).
+HSV_TARGET = {"hue": (285.0, 320.0), "saturation": (0.3, 1.0), "value": (0.2, 1.0)}
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score 95 % confidence interval of a success rate."""
+    if trials == 0:
+        return 0.0, 1.0
+    p = successes / trials
+    centre = (p + z * z / (2 * trials)) / (1 + z * z / trials)
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / (1 + z * z / trials)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _last_step(run: Path) -> int:
+    state = run / "checkpoints" / "last" / "training_state" / "training_step.json"
+    return json.loads(state.read_text())["step"] if state.is_file() else 0
+
+
+def train(variant: str, dataset: Path, run: Path, args: argparse.Namespace) -> Path:
+    """Train one variant with lerobot-train (resuming an interrupted run); returns its pretrained_model."""
+    checkpoint = run / "checkpoints" / "last" / "pretrained_model"
+    done = _last_step(run)
+    if done >= args.steps:
+        return checkpoint
+    common = [f"--steps={args.steps}", f"--save_freq={args.save_freq}", "--log_freq=100", "--num_workers=0"]
+    if done:
+        command = [f"--config_path={checkpoint / 'train_config.json'}", "--resume=true", f"--output_dir={run}"]
+    else:
+        command = [
+            *VARIANTS[variant],
+            f"--policy.calibration_file={dataset / 'calibration.json'}",
+            f"--policy.workspace_min=[{','.join(map(str, WORKSPACE_MIN))}]",
+            f"--policy.workspace_max=[{','.join(map(str, WORKSPACE_MAX))}]",
+            f"--policy.unet_preset={args.unet_preset}",
+            f"--policy.num_points={args.num_points}",
+            f"--policy.scheduler_warmup_steps={min(500, args.steps // 10)}",
+            "--policy.push_to_hub=false",
+            f"--policy.device={args.device}",
+            "--dataset.repo_id=local/so101_clutter_pick",
+            f"--dataset.root={dataset}",
+            f"--output_dir={run}",
+            f"--batch_size={args.batch_size}",
+            f"--seed={args.seed}",
+        ]
+    print(f"[train {variant}] lerobot-train {' '.join(command + common)}", flush=True)
+    subprocess.run([sys.executable, "-m", "lerobot.scripts.lerobot_train", *command, *common], check=True)
+    return checkpoint
+
+
+def mask_condition(name: str) -> dict:
+    """Keyword arguments of :func:`~lerobot_attention_dp3.sim.evaluate.evaluate` for a mask condition."""
+    if name == "gt":
+        return {}
+    if name == "hsv":
+        from lerobot_attention_dp3.segmentation import HsvSegmenter
+
+        segmenter = HsvSegmenter(**HSV_TARGET)
+        return {"mask_fn": lambda rgb: segmenter.segment(rgb[None], [""])[0]}
+    if name.startswith("dropout:"):
+        return {"mask_dropout_p": float(name.split(":", 1)[1])}
+    raise ValueError(f"mask condition {name!r}: use gt, hsv or dropout:P (0 <= P <= 1).")
+
+
+def evaluate_variant(checkpoint: Path, mask: str, out: Path, args: argparse.Namespace) -> dict:
+    """Evaluate one checkpoint under one mask condition (cached in ``out``)."""
+    if out.is_file():
+        return json.loads(out.read_text())
+    from lerobot_attention_dp3.sim.evaluate import evaluate, load_lerobot_policy
+    from lerobot_attention_dp3.sim.scene import RGBDCameraConfig
+
+    result = evaluate(
+        load_lerobot_policy(checkpoint, args.device),
+        levels=args.levels,
+        episodes_per_level=args.eval_episodes,
+        camera=RGBDCameraConfig(width=args.width, height=args.height),
+        max_episode_steps=args.max_episode_steps,
+        device=args.device,
+        **mask_condition(mask),
+    ).to_dict()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def summarise(results: dict[str, dict], levels: list[int]) -> dict:
+    """Per run: success counts, rates and Wilson 95 % intervals at every level."""
+    summary = {}
+    for name, result in results.items():
+        rows = {}
+        for level in result["levels"]:
+            lo, hi = wilson_interval(level["successes"], level["episodes"])
+            rows[str(level["level"])] = {
+                "successes": level["successes"], "episodes": level["episodes"],
+                "success_rate": level["success_rate"], "ci95": [lo, hi],
+            }
+        summary[name] = {"levels": rows, "mean_success_rate": sum(r["success_rate"] for r in rows.values()) / len(rows)}
+    return summary
+
+
+def markdown_table(summary: dict, levels: list[int]) -> str:
+    header = "| policy / masks | " + " | ".join(f"{level} distractors" for level in levels) + " | mean |"
+    lines = [header, "|" + "---|" * (len(levels) + 2)]
+    for name, row in summary.items():
+        cells = []
+        for level in levels:
+            r = row["levels"][str(level)]
+            cells.append(f"{r['success_rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] ({r['successes']}/{r['episodes']})")
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {row['mean_success_rate']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(summary: dict, levels: list[int], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for name, row in summary.items():
+        rates = [row["levels"][str(level)]["success_rate"] for level in levels]
+        lo = [rate - row["levels"][str(level)]["ci95"][0] for rate, level in zip(rates, levels, strict=True)]
+        hi = [row["levels"][str(level)]["ci95"][1] - rate for rate, level in zip(rates, levels, strict=True)]
+        ax.errorbar(levels, rates, yerr=[lo, hi], marker="o", capsize=3, label=name)
+    ax.set_xlabel("distractors at evaluation (kinds unseen in training)")
+    ax.set_ylabel("success rate (95 % CI)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xticks(levels)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("SO-101 pick under clutter (simulation)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> dict:
+    from lerobot_attention_dp3.sim.record import RecordConfig, record_dataset
+    from lerobot_attention_dp3.sim.scene import RGBDCameraConfig
+
+    output = Path(args.output).resolve()
+    output.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    dataset = output / "dataset"
+    if not dataset.exists():
+        record_dataset(RecordConfig(
+            root=dataset, num_episodes=args.episodes, seed=args.seed,
+            camera=RGBDCameraConfig(width=args.width, height=args.height),
+        ))
+    results = {}
+    for variant in args.variants:
+        checkpoint = train(variant, dataset, output / "train" / variant, args)
+        # dp3 reads no mask: one evaluation is enough for every mask condition.
+        for mask in args.masks if variant != "dp3" else args.masks[:1]:
+            name = variant if len(args.masks) == 1 or variant == "dp3" else f"{variant} / {mask}"
+            results[name] = evaluate_variant(checkpoint, mask, output / "eval" / f"{variant}__{mask.replace(':', '')}.json", args)
+    summary = summarise(results, args.levels)
+    meta = {k: v for k, v in vars(args).items() if k != "func"}
+    (output / "results.json").write_text(json.dumps({"config": meta, "results": summary}, indent=2) + "\n")
+    table = markdown_table(summary, args.levels)
+    (output / "results.md").write_text(table)
+    plot(summary, args.levels, output / "clutter.png")
+    print(table)
+    print(f"results: {output / 'results.json'}\nplot: {output / 'clutter.png'}\n(total {time.perf_counter() - start:.0f} s)")
+    return summary
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--output", default="outputs/clutter_benchmark")
+    p.add_argument("--variants", nargs="+", default=["dp3", "attention_dp3"], choices=sorted(VARIANTS))
+    p.add_argument("--masks", nargs="+", default=["gt"], help="gt, hsv, dropout:P")
+    p.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3, 4, 5])
+    p.add_argument("--episodes", type=int, default=10, help="scripted demonstrations (the paper: 10)")
+    p.add_argument("--eval-episodes", type=int, default=50, help="evaluation episodes per level")
+    p.add_argument("--steps", type=int, default=3000, help="training steps per policy")
+    p.add_argument("--save-freq", type=int, default=1000)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--unet-preset", default="small", help="small on CPU; dp3 for the paper's U-Net on a GPU")
+    p.add_argument("--num-points", type=int, default=512, help="DP3 uses 512 in simulation")
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--max-episode-steps", type=int, default=100, help="evaluation episode length (10 Hz)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parser().parse_args(argv)
+    for mask in args.masks:
+        mask_condition(mask)  # reject a bad mask condition before hours of training
+    run(args)
+
+
+if __name__ == "__main__":
+    main()

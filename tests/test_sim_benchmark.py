@@ -1,0 +1,45 @@
+"""The clutter benchmark: confidence intervals, and a miniature of the whole path (record, train, evaluate)."""
+
+import json
+
+import pytest
+
+from lerobot_attention_dp3.sim.benchmark import main, mask_condition, wilson_interval
+
+
+def test_wilson_interval_hand_values():
+    assert wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+    assert wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    assert wilson_interval(50, 50) == pytest.approx((0.9287, 1.0), abs=1e-4)
+
+
+def test_mask_conditions():
+    assert mask_condition("gt") == {}
+    assert mask_condition("dropout:0.5") == {"mask_dropout_p": 0.5}
+    assert callable(mask_condition("hsv")["mask_fn"])
+    with pytest.raises(ValueError, match="mask condition"):
+        mask_condition("perfect")
+
+
+@pytest.mark.slow
+def test_miniature_benchmark_writes_json_table_and_plot(tmp_path):
+    out = tmp_path / "bench"
+    main([
+        "--output", str(out), "--variants", "attention_dp3", "--episodes", "2", "--steps", "2",
+        "--save-freq", "2", "--batch-size", "4", "--unet-preset", "tiny", "--num-points", "128",
+        "--eval-episodes", "1", "--levels", "0", "3", "--max-episode-steps", "12", "--width", "160", "--height", "120",
+    ])
+    results = json.loads((out / "results.json").read_text())["results"]
+    levels = results["attention_dp3"]["levels"]
+    assert sorted(levels) == ["0", "3"]
+    for row in levels.values():
+        assert row["episodes"] == 1 and row["successes"] in (0, 1)
+        assert row["ci95"] == pytest.approx(list(wilson_interval(row["successes"], 1)))
+    assert "| attention_dp3 |" in (out / "results.md").read_text()
+    assert (out / "clutter.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    eval_file = out / "eval" / "attention_dp3__gt.json"
+    before = eval_file.stat().st_mtime
+    main(["--output", str(out), "--variants", "attention_dp3", "--episodes", "2", "--steps", "2", "--save-freq", "2",
+          "--batch-size", "4", "--unet-preset", "tiny", "--num-points", "128", "--eval-episodes", "1", "--levels", "0", "3",
+          "--max-episode-steps", "12", "--width", "160", "--height", "120"])
+    assert eval_file.stat().st_mtime == before  # a complete stage is not run again

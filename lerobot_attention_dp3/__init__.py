@@ -7,6 +7,7 @@ step with LeRobot (the LeRobot CLIs import it through the ``lerobot_policy_atten
 from .calibration import CameraCalibration, CalibrationError
 from .configuration_attention_dp3 import AttentionDP3Config, DP3Config
 from .modeling_attention_dp3 import AttentionDP3Policy, DP3Policy
+from . import safety  # noqa: F401  (registers the rollout safety steps)
 from .processor_attention_dp3 import (
     AttentionDP3ObservationProcessorStep,
     make_attention_dp3_pre_post_processors,

@@ -253,6 +253,8 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         return digest.digest()
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        if OBS_POINT_CLOUD in observation:
+            return observation  # a point-cloud dataset made by this step (attention-dp3-convert)
         if self.depth_key not in observation:
             raise KeyError(
                 f"The observation has no '{self.depth_key}' (keys: {sorted(observation)}). Record camera "
@@ -459,16 +461,24 @@ def make_attention_dp3_pre_post_processors(
         use_mask=config.uses_attention,
         cache_frames=config.point_cloud_cache_frames,
     )
+    # Rollout safety needs joint-position actions: "hold" sends the measured joint positions.
+    guard, action_safety = None, None
+    state, action = config.robot_state_feature, config.action_feature
+    if config.rollout_safety and state is not None and action is not None and state.shape == action.shape:
+        from .safety import make_safety_steps
+
+        guard, action_safety = make_safety_steps(config, dataset_stats)
     return make_policy_processor_pipelines(
         input_steps=[
             steps.rename_observations,
+            *([guard] if guard is not None else []),
             steps.add_batch_dim,
             steps.to_device,
             segmentation_step,
             observation_step,
             steps.normalize,
         ],
-        output_steps=[steps.unnormalize, steps.to_cpu],
+        output_steps=[steps.unnormalize, steps.to_cpu, *([action_safety] if action_safety is not None else [])],
     )
 
 

@@ -239,13 +239,14 @@ def check_checkpoint(pretrained: Path, policy_type: str, calibration: dict) -> d
     names = [step["registry_name"] for step in pre["steps"]]
     assert names == [
         "rename_observations_processor",
+        "attention_dp3_observation_guard",
         "to_batch_processor",
         "device_processor",
         "attention_dp3_segmentation_processor",
         "attention_dp3_observation_processor",
         "normalizer_processor",
     ], names
-    assert pre["steps"][3]["config"]["mask_source"] == "observation"
+    assert pre["steps"][4]["config"]["mask_source"] == "observation"
     step_config = pre["steps"][names.index("attention_dp3_observation_processor")]["config"]
     assert step_config["use_mask"] is (policy_type == "attention_dp3")
     assert step_config.get("calibration_file") is None
@@ -256,7 +257,11 @@ def check_checkpoint(pretrained: Path, policy_type: str, calibration: dict) -> d
     assert (pretrained / normalizer["state_file"]).is_file()
 
     post = json.loads((pretrained / "policy_postprocessor.json").read_text())
-    assert [step["registry_name"] for step in post["steps"]] == ["unnormalizer_processor", "device_processor"]
+    assert [step["registry_name"] for step in post["steps"]] == [
+        "unnormalizer_processor",
+        "device_processor",
+        "attention_dp3_action_safety",
+    ]
     return weights
 
 

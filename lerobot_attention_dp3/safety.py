@@ -1,0 +1,442 @@
+"""Safety steps for running ``attention_dp3`` / ``dp3`` on a real arm with the stock ``lerobot-rollout``.
+
+Two registered processor steps, saved in the checkpoint with their limits, share one
+:class:`SafetyChannel` (found by the ``channel`` id both steps store)::
+
+    preprocessor:  rename -> attention_dp3_observation_guard -> batch -> device -> segmentation -> points -> normalizer
+    postprocessor: unnormalizer -> device(cpu) -> attention_dp3_action_safety
+
+``lerobot-rollout`` (sync inference, the only engine these policies support) runs, every control tick,
+``robot.get_observation`` -> preprocessor -> ``policy.select_action`` -> postprocessor ->
+``robot.send_action`` (which clips again to ``--robot.max_relative_target`` against the motors' present
+position). The guard sees each raw observation, the action step each action about to be sent.
+
+Action units are the dataset's: on an SO-101 recorded with ``lerobot-record``, degrees for the five body
+joints (``use_degrees=true``, LeRobot's default) and 0-100 for the gripper, in motor order
+``shoulder_pan, shoulder_lift, elbow_flex, wrist_flex, wrist_roll, gripper`` (the order of
+``observation.state`` too).
+
+What happens in each case (all at rollout; training batches, which carry an action, pass untouched):
+
+- **Every action** is clamped to ``[joint_min, joint_max]`` (default: the training actions' min / max
+  widened by ``limit_margin`` of each joint's range), then to within ``max_delta`` per tick of the
+  previous command (of the measured position before the first command). So no command leaves the
+  joint limits seen in training, and none jumps by more than ``max_delta`` (default: 10 % of each
+  joint's training range per tick), whatever the policy outputs.
+- **Non-finite action** (NaN / inf from the model): the arm holds (see below), counted in ``holds``.
+- **Non-finite state** (a motor read gone wrong): the guard substitutes the last finite state for the
+  policy and the arm holds where it was last sent.
+- **Missing depth key, or a depth frame with fewer than ``min_valid_depth_fraction`` valid pixels**
+  (a lost frame): the guard substitutes the last good depth (and RGB) and the arm holds.
+- **Stale depth**: the same depth frame (byte-identical) for more than ``max_repeated_depth_frames``
+  consecutive ticks (a frozen stream: real depth is never identical twice) makes the arm hold until a
+  new frame arrives. ``0`` disables the check (noise-free simulated depth of a static scene repeats).
+- **Depth timestamp too old / camera lost / an exception in preprocessing or in the policy**: LeRobot
+  raises inside ``lerobot-rollout`` (``read_latest_depth`` raises ``TimeoutError`` for a frame older
+  than 500 ms) before any step of ours can act; the loop ends, LeRobot returns the arm to its start pose
+  (``--return_to_initial_position``, skipped if the camera is unreadable) and disconnects, which
+  releases torque (``disable_torque_on_disconnect``, default true). To hold instead of ending the
+  rollout, use ``attention-dp3-rollout`` (:mod:`lerobot_attention_dp3.rollout`), the same command with
+  a thin wrapper that turns these exceptions into holds.
+- **Fault on the very first tick** (no earlier good observation to hold with): the guard raises
+  :class:`UnsafeObservationError`, LeRobot ends the rollout before any command reaches the motors.
+
+"Hold" means: the command is this tick's measured joint position (the last command when this tick's
+reading is not finite, the last finite reading before any command), rate-limited like any command, so
+the arm stops where it is; the policy keeps its observation history (the substituted frames) and
+the action chunk in flight continues, rate-limited, once the fault clears.
+
+``attention-dp3-safety --checkpoint DIR [--max-delta ...]`` adds or retunes the steps in a saved
+checkpoint (limits are read from the checkpoint's own action statistics).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from lerobot.configs import PipelineFeatureType, PolicyFeature
+from lerobot.processor import (
+    ObservationProcessorStep,
+    PolicyAction,
+    PolicyActionProcessorStep,
+    ProcessorStepRegistry,
+    TransitionKey,
+)
+from lerobot.utils.constants import ACTION, OBS_STATE
+from safetensors.torch import load_file
+from torch import Tensor
+
+logger = logging.getLogger(__name__)
+
+GUARD_STEP = "attention_dp3_observation_guard"
+ACTION_STEP = "attention_dp3_action_safety"
+DEFAULT_LIMIT_MARGIN = 0.05
+DEFAULT_MAX_DELTA_FRACTION = 0.1
+DEFAULT_MAX_REPEATED_DEPTH_FRAMES = 10
+DEFAULT_MIN_VALID_DEPTH_FRACTION = 0.05
+
+
+class UnsafeObservationError(ValueError):
+    """A rollout observation is unusable and there is no earlier good one to hold with."""
+
+
+@dataclass
+class SafetyChannel:
+    """What the guard tells the action step about the current tick.
+
+    ``hold_reason`` is ``None`` on a good tick; ``measured`` is the last finite ``observation.state``
+    (1-d, action units) and ``measured_now`` whether it was read on this tick.
+    """
+
+    hold_reason: str | None = None
+    measured: Tensor | None = None
+    measured_now: bool = False
+
+
+_CHANNELS: dict[str, SafetyChannel] = {}
+
+
+def safety_channel(channel: str) -> SafetyChannel:
+    """The process-wide channel shared by the two steps that store this ``channel`` id."""
+    return _CHANNELS.setdefault(channel, SafetyChannel())
+
+
+@dataclass
+@ProcessorStepRegistry.register(name=GUARD_STEP)
+class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
+    """Checks each rollout observation before anything else touches it (see the module docstring).
+
+    Reads ``observation.state`` (B, S) and ``observation.images.<camera>_depth`` (B, 1, H, W) raw uint16
+    (or float) depth; ``observation.images.<camera>`` is substituted along with the depth on a lost
+    frame. Counters: ``holds`` (ticks flagged), ``last_reason``.
+    """
+
+    camera: str = "front"
+    channel: str = "attention_dp3"
+    max_repeated_depth_frames: int = DEFAULT_MAX_REPEATED_DEPTH_FRAMES
+    min_valid_depth_fraction: float = DEFAULT_MIN_VALID_DEPTH_FRACTION
+
+    def __post_init__(self):
+        if self.max_repeated_depth_frames < 0:
+            raise ValueError(
+                f"max_repeated_depth_frames={self.max_repeated_depth_frames}: give a tick count >= 0 (0 disables)."
+            )
+        if not 0.0 <= self.min_valid_depth_fraction < 1.0:
+            raise ValueError(
+                f"min_valid_depth_fraction={self.min_valid_depth_fraction}: give a share of pixels in [0, 1)."
+            )
+        self.depth_key = f"observation.images.{self.camera}_depth"
+        self.rgb_key = f"observation.images.{self.camera}"
+        self.holds = 0
+        self.last_reason: str | None = None
+        self.reset()
+
+    def get_config(self) -> dict[str, Any]:
+        return {
+            "camera": self.camera,
+            "channel": self.channel,
+            "max_repeated_depth_frames": self.max_repeated_depth_frames,
+            "min_valid_depth_fraction": self.min_valid_depth_fraction,
+        }
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
+
+    def reset(self) -> None:
+        self._good: dict[str, Any] = {}
+        self._depth_digest: bytes | None = None
+        self._repeats = 0
+        safety_channel(self.channel).hold_reason = None
+        safety_channel(self.channel).measured = None
+
+    def _depth_fault(self, depth: Tensor) -> str | None:
+        depth_f = depth.float()
+        valid = float((torch.isfinite(depth_f) & (depth_f > 0)).float().mean())
+        if valid < self.min_valid_depth_fraction:
+            return (
+                f"lost depth frame: {valid:.1%} valid pixels in '{self.depth_key}' "
+                f"(min_valid_depth_fraction={self.min_valid_depth_fraction})"
+            )
+        if self.max_repeated_depth_frames == 0:
+            return None
+        digest = hashlib.blake2b(depth.detach().cpu().contiguous().numpy().tobytes(), digest_size=16).digest()
+        self._repeats = self._repeats + 1 if digest == self._depth_digest else 0
+        self._depth_digest = digest
+        if self._repeats > self.max_repeated_depth_frames:
+            return (
+                f"stale depth: '{self.depth_key}' unchanged for {self._repeats + 1} ticks "
+                f"(max_repeated_depth_frames={self.max_repeated_depth_frames})"
+            )
+        return None
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        if self._current_transition.get(TransitionKey.ACTION) is not None:
+            return observation  # a training / offline batch
+        if OBS_STATE not in observation:
+            raise KeyError(
+                f"The observation has no '{OBS_STATE}' (keys: {sorted(observation)}); the safety guard needs the "
+                "robot's joint positions. Use a robot whose joints LeRobot reads as '<motor>.pos'."
+            )
+        faults = []
+        state = torch.as_tensor(observation[OBS_STATE])
+        safety_channel(self.channel).measured_now = bool(torch.isfinite(state).all())
+        if safety_channel(self.channel).measured_now:
+            safety_channel(self.channel).measured = state.reshape(-1, state.shape[-1])[0].detach().float().cpu()
+            self._good[OBS_STATE] = state
+        else:
+            faults.append((f"non-finite '{OBS_STATE}' {state.tolist()}", [OBS_STATE]))
+        if self.depth_key not in observation:
+            faults.append((f"missing '{self.depth_key}'", [self.depth_key, self.rgb_key]))
+        else:
+            depth = torch.as_tensor(observation[self.depth_key])
+            reason = self._depth_fault(depth)
+            if reason is None:
+                self._good[self.depth_key] = depth
+                if self.rgb_key in observation:
+                    self._good[self.rgb_key] = observation[self.rgb_key]
+            else:
+                faults.append((reason, [self.depth_key, self.rgb_key]))
+        channel = safety_channel(self.channel)
+        if not faults:
+            channel.hold_reason = None
+            return observation
+        reason = "; ".join(r for r, _ in faults)
+        missing = [k for _, keys in faults for k in keys if k not in self._good and k != self.rgb_key]
+        if missing or channel.measured is None:
+            raise UnsafeObservationError(
+                f"{reason}, and no earlier good observation to hold with. Check the robot's motors and camera "
+                f"'{self.camera}' (use_depth=true) before starting the rollout."
+            )
+        for _, keys in faults:
+            for key in keys:
+                if key in self._good:
+                    observation[key] = self._good[key]
+        channel.hold_reason = reason
+        self.holds += 1
+        if reason != self.last_reason:
+            logger.warning("Holding the arm: %s.", reason)
+        self.last_reason = reason
+        return observation
+
+
+@dataclass
+@ProcessorStepRegistry.register(name=ACTION_STEP)
+class AttentionDP3ActionSafetyStep(PolicyActionProcessorStep):
+    """Finite, in-limit, rate-limited actions; the hold position when the guard flagged the tick.
+
+    ``joint_min`` / ``joint_max`` / ``max_delta``: one value per action dimension, in action units
+    (degrees for SO-101 body joints, 0-100 for its gripper); ``max_delta`` is per control tick.
+    Input and output: ``(B, A)`` unnormalised actions (B = 1 at rollout), or ``(B, T, A)`` chunks whose
+    steps are limited in order. Counters: ``holds``,
+    ``clamped`` (ticks where a limit changed the action).
+    """
+
+    joint_min: list[float] = field(default_factory=list)
+    joint_max: list[float] = field(default_factory=list)
+    max_delta: list[float] = field(default_factory=list)
+    channel: str = "attention_dp3"
+
+    def __post_init__(self):
+        sizes = {len(self.joint_min), len(self.joint_max), len(self.max_delta)}
+        if len(sizes) != 1 or 0 in sizes:
+            raise ValueError(
+                f"joint_min ({len(self.joint_min)}), joint_max ({len(self.joint_max)}) and max_delta "
+                f"({len(self.max_delta)}) need one value per action dimension each."
+            )
+        if any(lo > hi for lo, hi in zip(self.joint_min, self.joint_max, strict=True)):
+            raise ValueError(f"joint_min {self.joint_min} must not exceed joint_max {self.joint_max}.")
+        if any(not d > 0 for d in self.max_delta):
+            raise ValueError(f"max_delta {self.max_delta} must be positive (action units per tick).")
+        self._lo = torch.tensor(self.joint_min, dtype=torch.float32)
+        self._hi = torch.tensor(self.joint_max, dtype=torch.float32)
+        self._delta = torch.tensor(self.max_delta, dtype=torch.float32)
+        self.holds = 0
+        self.clamped = 0
+        self.reset()
+
+    def get_config(self) -> dict[str, Any]:
+        return {
+            "joint_min": list(self.joint_min),
+            "joint_max": list(self.joint_max),
+            "max_delta": list(self.max_delta),
+            "channel": self.channel,
+        }
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
+
+    def reset(self) -> None:
+        self._last: Tensor | None = None
+
+    def action(self, action: PolicyAction) -> PolicyAction:
+        if action.shape[-1] != len(self.max_delta):
+            raise ValueError(
+                f"The action has {action.shape[-1]} dimensions but the safety limits have {len(self.max_delta)}. "
+                "Retune them for this policy with attention-dp3-safety --checkpoint <pretrained_model>."
+            )
+        if action.ndim == 3:
+            # A whole chunk (B, T, A), e.g. postprocessed at once: the steps are sent in order.
+            return torch.stack([self.action(action[:, t]) for t in range(action.shape[1])], dim=1)
+        if action.ndim != 2:
+            raise ValueError(
+                f"attention_dp3_action_safety takes (B, A) actions or (B, T, A) chunks; got {tuple(action.shape)}."
+            )
+        channel = safety_channel(self.channel)
+        measured = channel.measured if channel.measured is not None and channel.measured.numel() == action.shape[-1] else None
+        target = action.detach().float().cpu().clone()
+        finite = torch.isfinite(target).all(dim=-1)
+        hold_reason = channel.hold_reason or (None if bool(finite.all()) else "non-finite action from the policy")
+        if hold_reason is not None:
+            # Where the arm is: this tick's reading, else where it was last sent, else the last reading.
+            hold = measured if channel.measured_now or self._last is None else self._last
+            if hold is None:
+                raise FloatingPointError(f"{hold_reason} and no measured position to hold; not sending it.")
+            target[:] = hold
+            self.holds += 1
+        before = target.clone()
+        target = torch.minimum(torch.maximum(target, self._lo), self._hi)
+        reference = self._last if self._last is not None else measured
+        if reference is not None:
+            target = torch.minimum(torch.maximum(target, reference - self._delta), reference + self._delta)
+        if not torch.equal(before, target):
+            self.clamped += 1
+        self._last = target[0].clone()
+        return target.to(device=action.device, dtype=action.dtype)
+
+
+def limits_from_stats(
+    action_min: Tensor,
+    action_max: Tensor,
+    joint_min: list[float] | None = None,
+    joint_max: list[float] | None = None,
+    limit_margin: float = DEFAULT_LIMIT_MARGIN,
+    max_delta: list[float] | None = None,
+) -> dict[str, list[float]]:
+    """``joint_min`` / ``joint_max`` / ``max_delta`` for :class:`AttentionDP3ActionSafetyStep`.
+
+    Explicit values win; otherwise the training actions' range ``[min, max]`` widened by ``limit_margin``
+    of the range on each side, and ``max_delta`` = 10 % of the range per tick (at least 1e-3).
+    """
+    lo, hi = action_min.float().flatten(), action_max.float().flatten()
+    span = (hi - lo).clamp_min(0.0)
+    out = {
+        "joint_min": joint_min if joint_min is not None else (lo - limit_margin * span).tolist(),
+        "joint_max": joint_max if joint_max is not None else (hi + limit_margin * span).tolist(),
+        "max_delta": max_delta if max_delta is not None else (DEFAULT_MAX_DELTA_FRACTION * span).clamp_min(1e-3).tolist(),
+    }
+    for name, values in out.items():
+        if len(values) != lo.numel():
+            raise ValueError(f"{name} has {len(values)} values; the action has {lo.numel()} dimensions.")
+    return out
+
+
+def make_safety_steps(
+    config, dataset_stats: dict[str, dict[str, Tensor]] | None
+) -> tuple[AttentionDP3ObservationGuardStep, AttentionDP3ActionSafetyStep | None]:
+    """The guard and the action step for a policy ``config`` (reads its ``safety_*`` fields).
+
+    The action step needs the action range: from ``dataset_stats["action"]`` (training) or from explicit
+    ``safety_joint_min`` / ``safety_joint_max`` / ``safety_max_delta``; with neither (a pipeline built
+    without stats) it is ``None``.
+    """
+    channel = uuid.uuid4().hex
+    guard = AttentionDP3ObservationGuardStep(
+        camera=config.camera,
+        channel=channel,
+        max_repeated_depth_frames=config.safety_max_repeated_depth_frames,
+        min_valid_depth_fraction=config.safety_min_valid_depth_fraction,
+    )
+    stats = (dataset_stats or {}).get(ACTION, {})
+    explicit = [config.safety_joint_min, config.safety_joint_max, config.safety_max_delta]
+    if "min" in stats and "max" in stats:
+        limits = limits_from_stats(
+            torch.as_tensor(stats["min"]), torch.as_tensor(stats["max"]), config.safety_joint_min,
+            config.safety_joint_max, config.safety_limit_margin, config.safety_max_delta,
+        )
+    elif all(v is not None for v in explicit):
+        limits = dict(zip(("joint_min", "joint_max", "max_delta"), explicit, strict=True))
+    else:
+        return guard, None
+    return guard, AttentionDP3ActionSafetyStep(**limits, channel=channel)
+
+
+def add_safety_to_checkpoint(
+    checkpoint: str | Path,
+    joint_min: list[float] | None = None,
+    joint_max: list[float] | None = None,
+    limit_margin: float = DEFAULT_LIMIT_MARGIN,
+    max_delta: list[float] | None = None,
+    max_repeated_depth_frames: int = DEFAULT_MAX_REPEATED_DEPTH_FRAMES,
+    min_valid_depth_fraction: float = DEFAULT_MIN_VALID_DEPTH_FRACTION,
+) -> dict[str, Any]:
+    """Insert (or replace) the two safety steps in a saved ``pretrained_model`` folder, in place.
+
+    Limits not given are computed from the checkpoint's own action statistics (its unnormalizer's state
+    file). Returns the action step's config. The steps are built once to validate the values.
+    """
+    checkpoint = Path(checkpoint)
+    pre_path, post_path = checkpoint / "policy_preprocessor.json", checkpoint / "policy_postprocessor.json"
+    for path in (pre_path, post_path):
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} not found: pass the checkpoint's pretrained_model folder.")
+    camera = json.loads((checkpoint / "config.json").read_text())["camera"]
+    pre, post = json.loads(pre_path.read_text()), json.loads(post_path.read_text())
+    unnormalizer = next((s for s in post["steps"] if s.get("registry_name") == "unnormalizer_processor"), None)
+    if unnormalizer is None or "state_file" not in unnormalizer:
+        raise ValueError(f"{post_path} has no unnormalizer with saved statistics; pass joint_min, joint_max and max_delta.")
+    stats = load_file(checkpoint / unnormalizer["state_file"])
+    limits = limits_from_stats(stats[f"{ACTION}.min"], stats[f"{ACTION}.max"], joint_min, joint_max, limit_margin, max_delta)
+    channel = next(
+        (s["config"]["channel"] for s in pre["steps"] if s.get("registry_name") == GUARD_STEP), uuid.uuid4().hex
+    )
+    guard = AttentionDP3ObservationGuardStep(camera, channel, max_repeated_depth_frames, min_valid_depth_fraction)
+    action_step = AttentionDP3ActionSafetyStep(**limits, channel=channel)
+    pre["steps"] = [s for s in pre["steps"] if s.get("registry_name") != GUARD_STEP]
+    rename_at = next(i for i, s in enumerate(pre["steps"]) if s.get("registry_name") == "rename_observations_processor")
+    pre["steps"].insert(rename_at + 1, {"registry_name": GUARD_STEP, "config": guard.get_config()})
+    post["steps"] = [s for s in post["steps"] if s.get("registry_name") != ACTION_STEP]
+    post["steps"].append({"registry_name": ACTION_STEP, "config": action_step.get_config()})
+    pre_path.write_text(json.dumps(pre, indent=2))
+    post_path.write_text(json.dumps(post, indent=2))
+    return action_step.get_config()
+
+
+def _floats(text: str) -> list[float]:
+    return [float(v) for v in text.strip("[]").split(",")]
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Add or retune the rollout safety steps of a checkpoint (in place).")
+    parser.add_argument("--checkpoint", required=True, help="a pretrained_model folder")
+    parser.add_argument("--joint-min", type=_floats, help="per-joint lower limits, e.g. [-90,-100,-90,-95,-160,0]")
+    parser.add_argument("--joint-max", type=_floats, help="per-joint upper limits (degrees; gripper 0-100)")
+    parser.add_argument("--limit-margin", type=float, default=DEFAULT_LIMIT_MARGIN,
+                        help="share of each joint's training range added on both sides when limits come from the data")
+    parser.add_argument("--max-delta", type=_floats, help="largest change per tick of each joint (degrees; gripper 0-100)")
+    parser.add_argument("--max-repeated-depth-frames", type=int, default=DEFAULT_MAX_REPEATED_DEPTH_FRAMES,
+                        help="identical depth frames in a row before the arm holds (0 disables)")
+    parser.add_argument("--min-valid-depth-fraction", type=float, default=DEFAULT_MIN_VALID_DEPTH_FRACTION,
+                        help="share of valid depth pixels below which a frame counts as lost")
+    args = parser.parse_args(argv)
+    limits = add_safety_to_checkpoint(
+        args.checkpoint, args.joint_min, args.joint_max, args.limit_margin, args.max_delta,
+        args.max_repeated_depth_frames, args.min_valid_depth_fraction,
+    )
+    for name in ("joint_min", "joint_max", "max_delta"):
+        print(f"{name}: [{', '.join(f'{v:.4g}' for v in limits[name])}]")
+
+
+if __name__ == "__main__":
+    main()

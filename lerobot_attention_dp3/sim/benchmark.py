@@ -1,7 +1,8 @@
 """The clutter benchmark: DP3 vs Attention-DP3 success against the number of distractors, on the SO-101 sim.
 
-One command records scripted demonstrations, trains every policy variant on them with ``lerobot-train``
-(same data, seed and steps), evaluates each at distractor levels 0..5 on fixed evaluation seeds (the
+One command records scripted demonstrations, converts them to point-cloud datasets with the policy's own
+observation step (``attention-dp3-convert``: training then decodes no images), trains every policy variant
+on them with ``lerobot-train`` (same data, seed and steps), evaluates each at distractor levels 0..5 on fixed evaluation seeds (the
 same initial states for every policy) under each mask condition, and writes:
 
 - ``results.json``: success counts and rates with Wilson 95 % confidence intervals per level;
@@ -32,6 +33,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+from lerobot_attention_dp3.sim.record import DEFAULT_REPO_ID as REPO_ID
 
 VARIANTS: dict[str, list[str]] = {
     "dp3": ["--policy.type=dp3"],
@@ -66,6 +69,25 @@ def _last_step(run: Path) -> int:
     return json.loads(state.read_text())["step"] if state.is_file() else 0
 
 
+def target_points(variant: str) -> float:
+    return 0.25 if variant == "attn_target_points" else 0.0
+
+
+def point_dataset(dataset: Path, output: Path, share: float, args: argparse.Namespace) -> Path:
+    """The point-cloud copy of the demonstrations for one ``target_points`` setting (made once)."""
+    from lerobot_attention_dp3.convert import convert_to_points
+    from lerobot_attention_dp3.processor_attention_dp3 import AttentionDP3ObservationProcessorStep
+
+    root = output / f"points_{args.num_points}_tp{share:g}"
+    if root.exists():
+        return root
+    step = AttentionDP3ObservationProcessorStep(
+        camera="front", calibration_file=str(dataset / "calibration.json"), workspace_min=WORKSPACE_MIN,
+        workspace_max=WORKSPACE_MAX, num_points=args.num_points, target_points=share, cache_frames=0,
+    )
+    return convert_to_points(REPO_ID, dataset, root, step, output_repo_id=REPO_ID + "_points")
+
+
 def train(variant: str, dataset: Path, run: Path, args: argparse.Namespace) -> Path:
     """Train one variant with lerobot-train (resuming an interrupted run); returns its pretrained_model."""
     checkpoint = run / "checkpoints" / "last" / "pretrained_model"
@@ -83,10 +105,11 @@ def train(variant: str, dataset: Path, run: Path, args: argparse.Namespace) -> P
             f"--policy.workspace_max=[{','.join(map(str, WORKSPACE_MAX))}]",
             f"--policy.unet_preset={args.unet_preset}",
             f"--policy.num_points={args.num_points}",
+            f"--policy.target_points={target_points(variant)}",
             f"--policy.scheduler_warmup_steps={min(500, args.steps // 10)}",
             "--policy.push_to_hub=false",
             f"--policy.device={args.device}",
-            "--dataset.repo_id=local/so101_clutter_pick",
+            f"--dataset.repo_id={REPO_ID}_points",
             f"--dataset.root={dataset}",
             f"--output_dir={run}",
             f"--batch_size={args.batch_size}",
@@ -193,12 +216,13 @@ def run(args: argparse.Namespace) -> dict:
     dataset = output / "dataset"
     if not dataset.exists():
         record_dataset(RecordConfig(
-            root=dataset, num_episodes=args.episodes, seed=args.seed,
+            root=dataset, repo_id=REPO_ID, num_episodes=args.episodes, seed=args.seed,
             camera=RGBDCameraConfig(width=args.width, height=args.height),
         ))
     results = {}
     for variant in args.variants:
-        checkpoint = train(variant, dataset, output / "train" / variant, args)
+        points = point_dataset(dataset, output, target_points(variant), args)
+        checkpoint = train(variant, points, output / "train" / variant, args)
         # dp3 reads no mask: one evaluation is enough for every mask condition.
         for mask in args.masks if variant != "dp3" else args.masks[:1]:
             name = variant if len(args.masks) == 1 or variant == "dp3" else f"{variant} / {mask}"

@@ -147,7 +147,7 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
                 return torch.as_tensor(np.asarray(array), dtype=torch.float32, device=device)
 
             self._device_cache[device] = {
-                "rays": tensor(rays),
+                "rays_t": tensor(rays.T),
                 "T_base_depth": tensor(c.T_base_depth),
                 "T_color_base": tensor(c.T_color_base),
                 "K_color": tensor(c.color.K),
@@ -205,12 +205,13 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
 
     def _frame(self, depth_m: Tensor, mask: Tensor | None, const: dict[str, Tensor]) -> tuple[Tensor, Tensor] | None:
         """One frame: (H, W) metres [+ (H, W) bool mask] -> cropped candidate points and their mask values."""
-        points = geometry.transform_points(geometry.backproject(depth_m, const["rays"]), const["T_base_depth"])
-        keep = (depth_m.flatten() > 0) & geometry.in_box(points, const["box_min"], const["box_max"])
-        points = points[keep]
-        if points.shape[0] == 0:
+        points_t = geometry.backproject_to_base(depth_m, const["rays_t"], const["T_base_depth"])
+        keep = (depth_m.reshape(-1) > 0) & geometry.in_box_columns(points_t, const["box_min"], const["box_max"])
+        index = keep.nonzero().squeeze(1)
+        if index.numel() == 0:
             return None
-        points = points[geometry.even_subset(points.shape[0], self.max_fps_input_points, points.device)]
+        index = index[geometry.even_subset(index.numel(), self.max_fps_input_points, index.device)]
+        points = points_t[:, index].T.contiguous()
         if mask is None or self.target_points <= 0:
             return points, torch.empty(0, dtype=torch.bool, device=points.device)
         c = self._calib.color

@@ -36,10 +36,13 @@ def test_backprojection_of_known_pixels():
     depth = torch.zeros(3, 4)
     depth[2, 3] = 2.0  # pixel u=3, v=2
     depth[1, 1] = 0.5  # u=1, v=1
-    points = geometry.backproject(depth, rays)
-    assert points.shape == (12, 3)
-    assert points[2 * 4 + 3].tolist() == pytest.approx([(3 - 1.5) / 100 * 2, (2 - 1.0) / 200 * 2, 2.0])
-    assert points[1 * 4 + 1].tolist() == pytest.approx([(1 - 1.5) / 100 * 0.5, 0.0, 0.5])
+    T = torch.eye(4)
+    T[:3, 3] = torch.tensor([1.0, 2.0, 3.0])  # depth camera 1, 2, 3 m from the base origin
+    points = geometry.backproject_to_base(depth, rays.T.contiguous(), T)
+    assert points.shape == (3, 12)
+    assert points[:, 2 * 4 + 3].tolist() == pytest.approx([1 + (3 - 1.5) / 100 * 2, 2 + (2 - 1.0) / 200 * 2, 5.0])
+    assert points[:, 1 * 4 + 1].tolist() == pytest.approx([1 + (1 - 1.5) / 100 * 0.5, 2.0, 3.5])
+    assert points[:, 0].tolist() == pytest.approx([1.0, 2.0, 3.0])  # no depth: the camera origin
 
 
 def test_rays_undo_distortion():
@@ -57,8 +60,8 @@ def test_transform_and_crop():
     T[:3, 3] = torch.tensor([0.1, 0.2, 0.3])
     out = geometry.transform_points(torch.tensor([[1.0, 0, 0], [0, 0, 1]]), T)
     assert torch.allclose(out, torch.tensor([[0.1, 1.2, 0.3], [0.1, 0.2, 1.3]]))
-    inside = geometry.in_box(out, torch.tensor([0.0, 0.0, 0.0]), torch.tensor([1.0, 1.2, 1.0]))
-    assert inside.tolist() == [True, False]
+    inside = geometry.in_box_columns(out.T, torch.tensor([0.0, 0.0, 0.0]), torch.tensor([1.0, 1.2, 1.0]))
+    assert inside.tolist() == [True, False]  # inclusive at y = 1.2, outside at z = 1.3
 
 
 def test_fps_on_a_line_picks_the_extremes():
@@ -129,6 +132,16 @@ def test_distance_field_square_full_and_empty():
     assert np.isfinite(full).all() and full.max() == pytest.approx(1.0)
     assert full[2, 2] == pytest.approx(1.0) and full[0, 0] == pytest.approx(1 / 3)
     assert not geometry.mask_distance_field(np.zeros((4, 4), bool)).any()
+
+
+def test_distance_field_equals_the_whole_image_transform():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        mask = np.zeros((60, 80), np.uint8)
+        for _ in range(rng.integers(1, 4)):  # a few blobs, some touching the border
+            cv2.circle(mask, (int(rng.integers(0, 80)), int(rng.integers(0, 60))), int(rng.integers(2, 15)), 1, -1)
+        whole = cv2.distanceTransform(np.pad(mask, 1), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+        assert np.allclose(geometry.mask_distance_field(mask.astype(bool)), whole / whole.max(), atol=1e-6)
 
 
 def test_lookup_and_tri_field():

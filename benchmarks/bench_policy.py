@@ -24,14 +24,14 @@ import torch
 
 
 def read_bandwidth_gbs(size_mb: int = 1024, repeats: int = 5) -> float:
-    """Memory read bandwidth measured with a large numpy reduction, GB/s."""
-    a = np.ones(size_mb * 2**20 // 8)
+    """Memory read bandwidth measured with a large torch reduction (all threads), GB/s."""
+    a = torch.ones(size_mb * 2**20 // 4)
     best = float("inf")
     for _ in range(repeats):
         start = time.perf_counter()
         a.sum()
         best = min(best, time.perf_counter() - start)
-    return a.nbytes / best / 1e9
+    return a.numel() * 4 / best / 1e9
 
 
 def measure(policy_type: str, preset: str, dtype: str, device: str, repeats: int) -> dict:
@@ -78,6 +78,7 @@ def main() -> None:
     parser.add_argument("--presets", nargs="+", default=["dp3", "small"])
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved runs per configuration (median)")
     parser.add_argument("--child", nargs=4, metavar=("TYPE", "PRESET", "DTYPE", "DEVICE"))
     args = parser.parse_args()
     if args.child:
@@ -86,13 +87,22 @@ def main() -> None:
     mem = "peak GPU MB" if args.device == "cuda" else "peak RSS MB"
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}")
     for preset in args.presets:
+        # Interleave the configurations over several rounds and keep the median: one run can be slowed
+        # by the machine, and the dp3 / attention_dp3 gap is a few percent.
+        rounds: dict[tuple[str, str], list[dict]] = {}
+        for _ in range(args.rounds):
+            for policy_type in ("dp3", "attention_dp3"):
+                for dtype in ("float32", "bfloat16"):
+                    r = run_subprocess([policy_type, preset, dtype, args.device, "--repeats", str(args.repeats)])
+                    rounds.setdefault((policy_type, dtype), []).append(r)
         runs = {}
-        for policy_type in ("dp3", "attention_dp3"):
-            for dtype in ("float32", "bfloat16"):
-                r = run_subprocess([policy_type, preset, dtype, args.device, "--repeats", str(args.repeats)])
-                runs[policy_type, dtype] = r
-                print(f"{preset:6s} {policy_type:14s} {dtype:9s} {r['params_m']:8.2f} M params  "
-                      f"chunk {r['latency_s']:.3f} s  {mem} {r['peak_mb']:.0f}")
+        for key, results in rounds.items():
+            r = dict(results[0])
+            r["latency_s"] = statistics.median(x["latency_s"] for x in results)
+            r["peak_mb"] = statistics.median(x["peak_mb"] for x in results)
+            runs[key] = r
+            print(f"{preset:6s} {key[0]:14s} {key[1]:9s} {r['params_m']:8.2f} M params  chunk {r['latency_s']:.3f} s "
+                  f"(runs {', '.join(f'{x['latency_s']:.3f}' for x in results)})  {mem} {r['peak_mb']:.0f}")
         base, attn = runs["dp3", "float32"], runs["attention_dp3", "float32"]
         print(f"{preset}: attention branch +{(attn['latency_s'] / base['latency_s'] - 1) * 100:.1f} % latency, "
               f"+{attn['peak_mb'] - base['peak_mb']:.0f} MB peak memory, +{attn['params_m'] - base['params_m']:.2f} M params")

@@ -112,6 +112,39 @@ class TriFieldEncoder(nn.Module):
         return self.fuse(torch.cat([enc(x) for enc, x in zip(self.encoders, inputs, strict=True)], dim=-1))
 
 
+class MatmulConv1d(nn.Conv1d):
+    """``nn.Conv1d`` that runs as unfold + one matrix product on CPU (same parameters and state dict).
+
+    Written here because no library offers it: PyTorch's CPU ``conv1d`` has no fast bfloat16 path at
+    DP3's shapes (batch 1, 4-16 time steps, up to 2048 x 2048 x 5 kernels: 2.5 s per 10-step chunk of the
+    default U-Net on this project's CPU, against 0.45 s through the GEMM, which uses the CPU's bf16
+    matrix units). In float32 both forms cost the same (about 0.9 s). Results match ``nn.Conv1d``.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.device.type != "cpu" or self.groups != 1 or self.dilation != (1,) or self.padding_mode != "zeros":
+            return super().forward(x)
+        (k,), (stride,), (pad,) = self.kernel_size, self.stride, self.padding
+        columns = nn.functional.pad(x, (pad, pad)).unfold(2, k, stride)  # (B, C, L_out, k)
+        columns = columns.permute(0, 2, 1, 3).reshape(x.shape[0], columns.shape[2], -1)  # (B, L_out, C * k)
+        out = nn.functional.linear(columns, self.weight.reshape(self.out_channels, -1), self.bias)
+        return out.transpose(1, 2)
+
+
+def _use_matmul_convs(module: nn.Module) -> None:
+    """Replace every ``nn.Conv1d`` below ``module`` by a :class:`MatmulConv1d` with the same weights."""
+    for name, child in module.named_children():
+        if type(child) is nn.Conv1d:
+            fast = MatmulConv1d(
+                child.in_channels, child.out_channels, child.kernel_size, child.stride, child.padding,
+                child.dilation, child.groups, child.bias is not None, child.padding_mode,
+            )
+            fast.load_state_dict(child.state_dict())
+            setattr(module, name, fast)
+        else:
+            _use_matmul_convs(child)
+
+
 class AttentionDP3Model(nn.Module):
     """Observation encoders + conditional U-Net + DDIM: the whole denoising model.
 
@@ -144,6 +177,7 @@ class AttentionDP3Model(nn.Module):
             )
             cond_per_step += config.field_feature_dim
         self.unet = DiffusionConditionalUnet1d(config, global_cond_dim=cond_per_step * config.n_obs_steps)
+        _use_matmul_convs(self.unet)
         self.noise_scheduler = DDIMScheduler(
             num_train_timesteps=config.num_train_timesteps,
             beta_start=config.beta_start,

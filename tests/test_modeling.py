@@ -253,3 +253,26 @@ def test_model_card_says_what_the_policy_needs(monkeypatch):
     assert "calibration is stored in this checkpoint" in text and "attention-dp3-configure" in text
     dp3_text = DP3Policy(config(DP3Config)).requirements_markdown()
     assert "_mask" not in dp3_text and "`dp3` policy" in dp3_text
+
+
+@pytest.mark.parametrize("cin, cout, kernel, stride, padding", [(6, 16, 5, 1, 2), (16, 16, 3, 2, 1), (32, 6, 1, 1, 0)])
+def test_matmul_conv_equals_torch_conv(cin, cout, kernel, stride, padding):
+    from lerobot_attention_dp3.modeling_attention_dp3 import MatmulConv1d
+
+    conv = torch.nn.Conv1d(cin, cout, kernel, stride, padding)
+    fast = MatmulConv1d(cin, cout, kernel, stride, padding)
+    fast.load_state_dict(conv.state_dict())
+    for length in (16, 8, 4):
+        x = torch.randn(3, cin, length, requires_grad=True)
+        assert torch.allclose(fast(x), conv(x), atol=1e-5)
+        grad_fast = torch.autograd.grad(fast(x).sum(), x)[0]
+        assert torch.allclose(grad_fast, torch.autograd.grad(conv(x).sum(), x)[0], atol=1e-5)
+
+
+def test_unet_uses_matmul_convs_with_unchanged_state_dict_keys():
+    from lerobot_attention_dp3.modeling_attention_dp3 import MatmulConv1d
+
+    policy = DP3Policy(config(DP3Config))
+    convs = [m for m in policy.model.unet.modules() if isinstance(m, torch.nn.Conv1d)]
+    assert convs and all(isinstance(m, MatmulConv1d) for m in convs)
+    assert all(".weight" in k or ".bias" in k or "workspace" in k or "ema_updates" in k for k in policy.model.state_dict())

@@ -2,7 +2,7 @@
 
 Runs LeRobot's training step by hand (dataloader -> preprocessor -> forward/backward -> AdamW ->
 policy.update) on a synthetic RGB-D dataset, timing the data loading, the preprocessor and the update
-separately, with the preprocessor's frame cache on (default) and off, after one warm-up epoch.
+separately, after one warm-up epoch, with the preprocessor's frame cache on (default) and off.
 
     python benchmarks/bench_train.py [--preset small] [--steps 30] [--batch-size 16]
 """
@@ -16,22 +16,23 @@ import time
 from pathlib import Path
 
 import torch
-from lerobot.datasets import LeRobotDataset
+from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from lerobot_attention_dp3 import AttentionDP3Config, DP3Config
 from lerobot_attention_dp3.synthetic import make_dataset
 
+BOX = {"workspace_min": [0.0, -0.3, 0.002], "workspace_max": [0.45, 0.3, 0.3]}
 
-def run(cfg_cls, root: Path, preset: str, steps: int, batch_size: int, cache_frames: int) -> dict:
+
+def run(cfg_cls, repo_id: str, root: Path, preset: str, steps: int, batch_size: int, cache_frames: int) -> dict:
     cfg = cfg_cls(
-        calibration_file=str(root / "calibration.json"), workspace_min=[0.0, -0.3, 0.002], workspace_max=[0.45, 0.3, 0.3],
-        unet_preset=preset, num_points=1024, device="cpu", point_cloud_cache_frames=cache_frames,
+        calibration_file=str(root / "calibration.json"), **BOX, unet_preset=preset, num_points=1024, device="cpu", point_cloud_cache_frames=cache_frames,
     )
-    delta = {k: [i / 10 for i in cfg.observation_delta_indices] for k in
-             ["observation.images.front", "observation.images.front_depth", "observation.images.front_mask", "observation.state"]}
-    delta["action"] = [i / 10 for i in cfg.action_delta_indices]
-    dataset = LeRobotDataset("local/synthetic_rgbd", root=root, delta_timestamps=delta)
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    delta = {k: [i / meta.fps for i in cfg.observation_delta_indices] for k in meta.features if k.startswith("observation.")}
+    delta["action"] = [i / meta.fps for i in cfg.action_delta_indices]
+    dataset = LeRobotDataset(repo_id, root=root, delta_timestamps=delta)
     policy = make_policy(cfg, ds_meta=dataset.meta)
     preprocessor, _ = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
     optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
@@ -80,9 +81,9 @@ def main() -> None:
         print(f"synthetic dataset: {args.episodes} episodes, colour 320x240, depth 256x192; batch {args.batch_size}, "
               f"preset {args.preset}, 1024 points, {torch.get_num_threads()} threads")
         for cfg_cls in (DP3Config, AttentionDP3Config):
-            for cache in (20000, 0):
-                r = run(cfg_cls, root, args.preset, args.steps, args.batch_size, cache)
-                print(f"{cfg_cls.__name__[:-6]:12s} cache {'on ' if cache else 'off'}: {r['steps_per_s']:.2f} steps/s "
+            for label, cache in (("cache on ", 20000), ("cache off", 0)):
+                r = run(cfg_cls, "local/synthetic_rgbd", root, args.preset, args.steps, args.batch_size, cache)
+                print(f"{cfg_cls.__name__[:-6]:12s} {label}: {r['steps_per_s']:.2f} steps/s "
                       f"(data {r['data_ms']:.0f} ms, preprocess {r['preprocess_ms']:.0f} ms, update {r['update_ms']:.0f} ms; "
                       f"preprocessing {r['preprocess_share'] * 100:.0f} % of a step)")
     print(f"(run at {time.strftime('%Y-%m-%d %H:%M')})")

@@ -101,8 +101,6 @@ class AttentionDP3Config(PreTrainedConfig):
     max_fps_input_points: int = 16384
     target_points: float = 0.0
     point_cloud_cache_frames: int = 20000
-    # Set by validate_features when the dataset holds precomputed points (attention-dp3-convert).
-    precomputed_points: bool = False
 
     # Target mask: "observation" (in the dataset / from the simulator), "grounded_sam2", "hsv" or "none"
     mask_source: str = "observation"
@@ -264,10 +262,6 @@ class AttentionDP3Config(PreTrainedConfig):
             raise ValueError(f"The policy needs an '{ACTION}' output feature; the dataset has none.")
         if OBS_STATE not in features:
             raise ValueError(f"The policy needs '{OBS_STATE}' (robot joint state); the dataset has none.")
-        if OBS_POINT_CLOUD in features:
-            self._take_precomputed_points(features)
-        if self.precomputed_points:
-            return
         needed = [self.depth_key]
         if self.uses_attention:
             needed.append(self.mask_key if self.mask_source == "observation" else self.rgb_key)
@@ -293,24 +287,6 @@ class AttentionDP3Config(PreTrainedConfig):
                     f"'{key}' is {shape[-1]}x{shape[-2]} but the calibration says {stream.width}x{stream.height}. "
                     "Use the calibration of the camera mode the dataset was recorded with."
                 )
-
-    def _take_precomputed_points(self, features: dict) -> None:
-        """A point-cloud dataset: check its shapes, and keep its points away from the normalizer."""
-        expected = (self.num_points, 3)
-        keys = [OBS_POINT_CLOUD] + ([OBS_ATTENTION_FIELDS] if self.uses_attention else [])
-        for key in keys:
-            if key not in features or tuple(features[key].shape) != expected:
-                found = tuple(features[key].shape) if key in features else "missing"
-                raise ValueError(
-                    f"The point-cloud dataset's '{key}' is {found}, the policy needs {expected}: pass the "
-                    "--policy.num_points the dataset was converted with (meta/attention_dp3_points.json)."
-                )
-        # Any non-image observation key is a STATE feature that LeRobot's normalizer would rescale with
-        # dataset statistics; the points are normalised by the workspace box inside the model instead.
-        self.input_features = {
-            k: v for k, v in features.items() if k not in (OBS_POINT_CLOUD, OBS_ATTENTION_FIELDS)
-        }
-        self.precomputed_points = True
 
     @property
     def observation_delta_indices(self) -> list[int]:

@@ -16,10 +16,8 @@ The U-Net is conditioned on ``c = [z_pc, z_state, z_attn]`` for each of the ``n_
 from __future__ import annotations
 
 import copy
-import json
 import logging
 from collections import deque
-from pathlib import Path
 
 import torch
 from diffusers.schedulers.scheduling_ddim import DDIMScheduler
@@ -262,40 +260,6 @@ class _CastTo(nn.Module):
         return x.to(self.dtype)
 
 
-def _check_point_dataset(config: AttentionDP3Config, dataset_meta) -> None:
-    """A point-cloud dataset must have been made with the observation settings this policy will use."""
-    root = getattr(dataset_meta, "root", None)
-    settings_file = Path(root) / "meta" / "attention_dp3_points.json" if root is not None else None
-    if settings_file is None or not settings_file.is_file():
-        return
-    made = json.loads(settings_file.read_text())
-    wanted = {
-        "camera": config.camera, "calibration": config.calibration, "workspace_min": list(config.workspace_min),
-        "workspace_max": list(config.workspace_max), "num_points": config.num_points,
-        "max_depth_m": config.max_depth_m, "max_fps_input_points": config.max_fps_input_points,
-        "target_points": config.target_points, "use_mask": config.uses_attention,
-    }
-    different = sorted(k for k in wanted if k != "use_mask" and not _same(made.get(k), wanted[k]))
-    if wanted["use_mask"] and not made.get("use_mask"):
-        different.append("use_mask")
-    if different:
-        raise ValueError(
-            f"The dataset's points were made with other settings ({', '.join(different)}) than this policy's "
-            f"(see {settings_file}); the robot would see different points than training. Pass the same "
-            "--policy.* values (the calibration file included) or convert the dataset again."
-        )
-
-
-def _same(a, b) -> bool:
-    if isinstance(a, dict) and isinstance(b, dict):
-        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
-    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
-        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
-    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
-        return abs(a - b) <= 1e-9 * max(1.0, abs(a), abs(b))
-    return a == b
-
-
 def _check_finite(batch: dict[str, Tensor], keys: list[str]) -> None:
     for key in keys:
         if key in batch and not torch.isfinite(batch[key]).all():
@@ -311,7 +275,7 @@ class AttentionDP3Policy(PreTrainedPolicy):
     config_class = AttentionDP3Config
     name = "attention_dp3"
 
-    def __init__(self, config: AttentionDP3Config, dataset_stats=None, dataset_meta=None, **kwargs):
+    def __init__(self, config: AttentionDP3Config, dataset_stats=None, **kwargs):
         super().__init__(config)
         if config.type != self.name:
             raise TypeError(
@@ -319,7 +283,6 @@ class AttentionDP3Policy(PreTrainedPolicy):
                 f"its own class (DP3Policy for dp3, AttentionDP3Policy for attention_dp3)."
             )
         config.validate_features()
-        _check_point_dataset(config, dataset_meta)
         self.model = AttentionDP3Model(config)
         # EMA of the weights (DP3: power 0.75, max 0.9999). The EMA copy is what inference uses and what
         # a checkpoint holds; diffusers' EMAModel (given no parameters of its own) supplies the decay.

@@ -254,8 +254,6 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         return digest.digest()
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
-        if OBS_POINT_CLOUD in observation:
-            return observation  # a point-cloud dataset made by this step (attention-dp3-convert)
         if self.depth_key not in observation:
             raise KeyError(
                 f"The observation has no '{self.depth_key}' (keys: {sorted(observation)}). Record camera "

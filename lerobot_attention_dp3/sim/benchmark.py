@@ -1,8 +1,7 @@
 """The clutter benchmark: DP3 vs Attention-DP3 success against the number of distractors, on the SO-101 sim.
 
-One command records scripted demonstrations, converts them to point-cloud datasets with the policy's own
-observation step (``attention-dp3-convert``: training then decodes no images), trains every policy variant
-on them with ``lerobot-train`` (same data, seed and steps), evaluates each at distractor levels 0..5 on fixed evaluation seeds (the
+One command records scripted demonstrations, trains every policy variant on them with ``lerobot-train``
+(same data, seed and steps), evaluates each at distractor levels 0..5 on fixed evaluation seeds (the
 same initial states for every policy) under each mask condition, and writes:
 
 - ``results.json``: success counts and rates with Wilson 95 % confidence intervals per level;
@@ -73,21 +72,6 @@ def target_points(variant: str) -> float:
     return 0.25 if variant == "attn_target_points" else 0.0
 
 
-def point_dataset(dataset: Path, output: Path, share: float, args: argparse.Namespace) -> Path:
-    """The point-cloud copy of the demonstrations for one ``target_points`` setting (made once)."""
-    from lerobot_attention_dp3.convert import convert_to_points
-    from lerobot_attention_dp3.processor_attention_dp3 import AttentionDP3ObservationProcessorStep
-
-    root = output / f"points_{args.num_points}_tp{share:g}"
-    if root.exists():
-        return root
-    step = AttentionDP3ObservationProcessorStep(
-        camera="front", calibration_file=str(dataset / "calibration.json"), workspace_min=WORKSPACE_MIN,
-        workspace_max=WORKSPACE_MAX, num_points=args.num_points, target_points=share, cache_frames=0,
-    )
-    return convert_to_points(REPO_ID, dataset, root, step, output_repo_id=REPO_ID + "_points")
-
-
 def train(variant: str, dataset: Path, run: Path, args: argparse.Namespace) -> Path:
     """Train one variant with lerobot-train (resuming an interrupted run); returns its pretrained_model."""
     checkpoint = run / "checkpoints" / "last" / "pretrained_model"
@@ -109,7 +93,7 @@ def train(variant: str, dataset: Path, run: Path, args: argparse.Namespace) -> P
             f"--policy.scheduler_warmup_steps={min(500, args.steps // 10)}",
             "--policy.push_to_hub=false",
             f"--policy.device={args.device}",
-            f"--dataset.repo_id={REPO_ID}_points",
+            f"--dataset.repo_id={REPO_ID}",
             f"--dataset.root={dataset}",
             f"--output_dir={run}",
             f"--batch_size={args.batch_size}",
@@ -221,8 +205,7 @@ def run(args: argparse.Namespace) -> dict:
         ))
     results = {}
     for variant in args.variants:
-        points = point_dataset(dataset, output, target_points(variant), args)
-        checkpoint = train(variant, points, output / "train" / variant, args)
+        checkpoint = train(variant, dataset, output / "train" / variant, args)
         # dp3 reads no mask: one evaluation is enough for every mask condition.
         for mask in args.masks if variant != "dp3" else args.masks[:1]:
             name = variant if len(args.masks) == 1 or variant == "dp3" else f"{variant} / {mask}"

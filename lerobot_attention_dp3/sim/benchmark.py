@@ -239,11 +239,21 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--max-episode-steps", type=int, default=100, help="evaluation episode length (10 Hz)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--quick", action="store_true",
+        help="the README's main job: Attention-DP3 only, 300 training steps, 10 episodes at 0 and 3 distractors",
+    )
     return p
+
+
+QUICK = {"variants": ["attention_dp3"], "steps": 300, "save_freq": 300, "batch_size": 16, "levels": [0, 3],
+         "eval_episodes": 10}
 
 
 def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
+    if args.quick:
+        vars(args).update(QUICK)
     for mask in args.masks:
         mask_condition(mask)  # reject a bad mask condition before hours of training
     run(args)

@@ -40,6 +40,17 @@ class CalibrationError(ValueError):
     """A calibration file or dict is missing, malformed or physically impossible."""
 
 
+def read_json(path: str | Path, what: str, missing_hint: str) -> Any:
+    """Parse a JSON file; a missing or malformed file raises :class:`CalibrationError` naming ``what``."""
+    path = Path(path)
+    if not path.is_file():
+        raise CalibrationError(f"{what} {path}: not found. {missing_hint}")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise CalibrationError(f"{what} {path}: not valid JSON ({e}). Fix the file or write it again.") from e
+
+
 def _fail(source: str, what: str, fix: str) -> CalibrationError:
     return CalibrationError(f"Calibration {source}: {what}. {fix}")
 
@@ -201,18 +212,12 @@ class CameraCalibration:
 
     @classmethod
     def load(cls, path: str | Path) -> CameraCalibration:
-        path = Path(path)
-        if not path.is_file():
-            raise _fail(
-                str(path),
-                "file not found",
-                "Pass --policy.calibration_file=<path to the camera's calibration JSON> "
-                "(see calibration/ for how to make one).",
-            )
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise _fail(str(path), f"is not valid JSON ({e})", "Fix the file or regenerate it.") from e
+        data = read_json(
+            path,
+            "Calibration file",
+            "Pass --policy.calibration_file=<path to the camera's calibration JSON> "
+            "(see calibration/README.md for how to make one).",
+        )
         return cls.from_dict(data, source=str(path))
 
     def save(self, path: str | Path) -> None:

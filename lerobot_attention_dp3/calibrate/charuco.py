@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from lerobot_attention_dp3.calibrate.geometry import project, rigid
-from lerobot_attention_dp3.calibration import CalibrationError, CameraIntrinsics
+from lerobot_attention_dp3.calibration import CalibrationError, CameraIntrinsics, read_json
 
 # A view needs this many ChArUco corners to take part in a calibration or a pose (a homography needs 4;
 # 6 non-collinear corners keep a single view from being degenerate).
@@ -135,16 +135,9 @@ class BoardSpec:
 
     @classmethod
     def load(cls, path: str | Path) -> BoardSpec:
-        path = Path(path)
-        if not path.is_file():
-            raise CalibrationError(
-                f"Board file {path}: not found. Pass the JSON written next to the board PNG by "
-                "`attention-dp3-calibrate board`."
-            )
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise CalibrationError(f"Board file {path}: not valid JSON ({e}).") from e
+        data = read_json(
+            path, "Board file", "Pass the JSON written next to the board PNG by `attention-dp3-calibrate board`."
+        )
         return cls.from_dict(data, source=str(path))
 
     def save(self, path: str | Path) -> None:

@@ -47,7 +47,7 @@ from lerobot_attention_dp3.calibrate.charuco import (
     detect_board,
 )
 from lerobot_attention_dp3.calibrate.geometry import invert, project, rigid, rot_x, rot_z, rotation_angle_deg
-from lerobot_attention_dp3.calibration import CalibrationError, CameraIntrinsics
+from lerobot_attention_dp3.calibration import CalibrationError, CameraIntrinsics, read_json
 
 JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll")
 BASE_LINK = "base_link"
@@ -247,15 +247,12 @@ def load_pose_samples(path: str | Path) -> list[PoseSample]:
     path = Path(path)
     if path.is_dir():
         path = path / POSES_FILE
-    if not path.is_file():
-        raise CalibrationError(
-            f"Poses file {path}: not found. Record poses with `attention-dp3-calibrate capture` or write "
-            'a JSON list of {"image": "pose_00.png", "joints_deg": {"shoulder_pan": ..., ...}}.'
-        )
-    try:
-        entries = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise CalibrationError(f"Poses file {path}: not valid JSON ({e}).") from e
+    entries = read_json(
+        path,
+        "Poses file",
+        "Record poses with `attention-dp3-calibrate capture` or write a JSON list of "
+        '{"image": "pose_00.png", "joints_deg": {"shoulder_pan": ..., ...}}.',
+    )
     if not isinstance(entries, list):
         raise CalibrationError(f"Poses file {path}: expected a JSON list of poses.")
     samples = []

@@ -108,13 +108,15 @@ def test_cli_with_checkpoint_logs_what_the_policy_sees(synthetic_dataset, datase
     assert 0 < targetness.sum() < NUM_POINTS and np.allclose(targetness + background, 1.0)
 
     # n_action_steps = 8 > 5 frames: one policy call at frame 0, its 8 actions at frames 0..7, in robot
-    # units (the postprocessor ran: DP3 clips normalised samples, so they stay within the action range).
+    # units. The postprocessor ran: DP3 clips normalised samples to the action range, and the rollout
+    # safety step then rate-limits them from the measured state within the range widened by its margin.
     stats = dataset.meta.stats["action"]
     for i, name in enumerate(STATE_NAMES):
         predicted = rows[f"/action/{name}/predicted"]
         assert sorted(r["t"] for r in predicted) == list(range(8)), name
         values = np.array([r["Scalars:scalars"] for r in predicted]).ravel()
-        assert np.all(values >= stats["min"][i] - 1e-5) and np.all(values <= stats["max"][i] + 1e-5), name
+        margin = 0.05 * (stats["max"][i] - stats["min"][i]) + 1e-5
+        assert np.all(values >= stats["min"][i] - margin) and np.all(values <= stats["max"][i] + margin), name
         assert sorted(r["t"] for r in rows[f"/action/{name}/dataset"]) == list(range(5)), name
     strips = by_frame(rows["/world/action_chunk"], "LineStrips3D:strips")
     assert list(strips) == [0] and np.asarray(strips[0][0]).shape == (8, 3)

@@ -109,14 +109,16 @@ def test_cli_with_checkpoint_logs_what_the_policy_sees(synthetic_dataset, datase
 
     # n_action_steps = 8 > 5 frames: one policy call at frame 0, its 8 actions at frames 0..7, in robot
     # units. The postprocessor ran: DP3 clips normalised samples to the action range, and the rollout
-    # safety step then rate-limits them from the measured state within the range widened by its margin.
-    stats = dataset.meta.stats["action"]
+    # safety step then limits them to the range widened by its margin, approached from the measured state
+    # (the synthetic expert starts outside the action range) at its maximum change per tick.
+    stats, state = dataset.meta.stats["action"], dataset.meta.stats["observation.state"]
     for i, name in enumerate(STATE_NAMES):
         predicted = rows[f"/action/{name}/predicted"]
         assert sorted(r["t"] for r in predicted) == list(range(8)), name
         values = np.array([r["Scalars:scalars"] for r in predicted]).ravel()
         margin = 0.05 * (stats["max"][i] - stats["min"][i]) + 1e-5
-        assert np.all(values >= stats["min"][i] - margin) and np.all(values <= stats["max"][i] + margin), name
+        low, high = min(stats["min"][i] - margin, state["min"][i]), max(stats["max"][i] + margin, state["max"][i])
+        assert np.all(values >= low) and np.all(values <= high), name
         assert sorted(r["t"] for r in rows[f"/action/{name}/dataset"]) == list(range(5)), name
     strips = by_frame(rows["/world/action_chunk"], "LineStrips3D:strips")
     assert list(strips) == [0] and np.asarray(strips[0][0]).shape == (8, 3)

@@ -27,6 +27,7 @@ OBS_POINT_CLOUD = "observation.point_cloud"
 OBS_ATTENTION_FIELDS = "observation.attention_fields"
 
 FIELD_CHANNELS = {"T": 0, "I": 1, "B": 2}
+MASK_SOURCES = ("observation", "grounded_sam2", "hsv", "none")
 FUSIONS = ("late", "shared", "early")
 FIELD_ENCODERS = ("scalar", "geometric")
 UNET_PRESETS = {
@@ -236,10 +237,8 @@ class AttentionDP3Config(PreTrainedConfig):
                 raise ValueError(f"fusion={self.fusion!r}: choose one of {FUSIONS}.")
             if self.field_encoder not in FIELD_ENCODERS:
                 raise ValueError(f"field_encoder={self.field_encoder!r}: choose one of {FIELD_ENCODERS}.")
-            if self.mask_source not in ("observation", "grounded_sam2", "hsv", "none"):
-                raise ValueError(
-                    f"mask_source={self.mask_source!r}: choose observation, grounded_sam2, hsv or none."
-                )
+            if self.mask_source not in MASK_SOURCES:
+                raise ValueError(f"mask_source={self.mask_source!r}: choose one of {MASK_SOURCES}.")
             if self.fusion == "early" and self.field_encoder != "scalar":
                 raise ValueError("field_encoder='geometric' needs fusion 'late' or 'shared' (early has no field encoder).")
 

@@ -25,7 +25,8 @@ from pathlib import Path
 from typing import Any
 
 from .calibration import CameraCalibration
-from .processor_attention_dp3 import MASK_SOURCES, AttentionDP3SegmentationProcessorStep
+from .configuration_attention_dp3 import MASK_SOURCES
+from .processor_attention_dp3 import AttentionDP3SegmentationProcessorStep
 
 OBSERVATION_STEP = "attention_dp3_observation_processor"
 SEGMENTATION_STEP = "attention_dp3_segmentation_processor"
@@ -79,8 +80,6 @@ def configure_checkpoint(
         for key, value in (("mask_source", mask_source), ("segmenter", segmenter), ("prompt", prompt)):
             if value is not None:
                 config[key] = seg[key] = value
-        if seg["mask_source"] not in MASK_SOURCES:
-            raise ValueError(f"mask_source={seg['mask_source']!r}: choose one of {MASK_SOURCES}.")
         AttentionDP3SegmentationProcessorStep(**seg)  # fail now, not on the robot, if the segmenter cannot be built
     target = checkpoint
     if output is not None:

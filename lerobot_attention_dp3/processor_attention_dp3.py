@@ -34,12 +34,11 @@ from torch import Tensor
 
 from . import geometry
 from .calibration import CameraCalibration
-from .configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD, AttentionDP3Config
+from .configuration_attention_dp3 import MASK_SOURCES, OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD, AttentionDP3Config
 
 logger = logging.getLogger(__name__)
 
 DEPTH_UNITS_M = {"mm": 0.001, "m": 1.0}
-MASK_SOURCES = ("observation", "grounded_sam2", "hsv", "none")
 
 
 class EmptyPointCloudError(ValueError):

@@ -1,5 +1,8 @@
 """Policy latency and memory: dp3 vs attention_dp3 at the same U-Net, fp32 vs bf16, and the CPU floor.
 
+fp32 runs twice on CPU: with MKL-packed weights (``cpu_packed_weights``, the default) and with a single
+copy of the weights (``float32-single``).
+
 Each configuration runs in its own subprocess (clean peak-memory figures). For each it prints the median
 latency of a chunk-producing ``select_action`` call (batch 1, preprocessed observation, 10 DDIM steps)
 and the process's peak resident memory. For the default U-Net it also measures this machine's memory
@@ -42,7 +45,10 @@ def measure(policy_type: str, preset: str, dtype: str, device: str, repeats: int
 
     cfg_cls, policy_cls = (DP3Config, DP3Policy) if policy_type == "dp3" else (AttentionDP3Config, AttentionDP3Policy)
     torch.manual_seed(0)
-    policy = policy_cls(config(cfg_cls, unet_preset=preset, inference_dtype=dtype, num_points=1024, device=device))
+    policy = policy_cls(config(
+        cfg_cls, unet_preset=preset, inference_dtype="bfloat16" if dtype == "bfloat16" else "float32",
+        cpu_packed_weights=dtype != "float32-single", num_points=1024, device=device,
+    ))
     policy = policy.to(device).eval()
     obs = {k: v[:1, -1].to(device) for k, v in batch(b=1).items() if k != "action"}
     noise = torch.randn(1, 16, ACTION_DIM, generator=torch.Generator().manual_seed(1)).to(device)
@@ -92,7 +98,7 @@ def main() -> None:
         rounds: dict[tuple[str, str], list[dict]] = {}
         for _ in range(args.rounds):
             for policy_type in ("dp3", "attention_dp3"):
-                for dtype in ("float32", "bfloat16"):
+                for dtype in ("float32", "float32-single", "bfloat16") if args.device == "cpu" else ("float32", "bfloat16"):
                     r = run_subprocess([policy_type, preset, dtype, args.device, "--repeats", str(args.repeats)])
                     rounds.setdefault((policy_type, dtype), []).append(r)
         runs = {}
@@ -101,17 +107,23 @@ def main() -> None:
             r["latency_s"] = statistics.median(x["latency_s"] for x in results)
             r["peak_mb"] = statistics.median(x["peak_mb"] for x in results)
             runs[key] = r
-            print(f"{preset:6s} {key[0]:14s} {key[1]:9s} {r['params_m']:8.2f} M params  chunk {r['latency_s']:.3f} s "
+            print(f"{preset:6s} {key[0]:14s} {key[1]:14s} {r['params_m']:8.2f} M params  chunk {r['latency_s']:.3f} s "
                   f"(runs {', '.join(f'{x['latency_s']:.3f}' for x in results)})  {mem} {r['peak_mb']:.0f}")
         base, attn = runs["dp3", "float32"], runs["attention_dp3", "float32"]
-        print(f"{preset}: attention branch +{(attn['latency_s'] / base['latency_s'] - 1) * 100:.1f} % latency, "
-              f"+{attn['peak_mb'] - base['peak_mb']:.0f} MB peak memory, +{attn['params_m'] - base['params_m']:.2f} M params")
+        print(f"{preset}: attention branch {(attn['latency_s'] / base['latency_s'] - 1) * 100:+.1f} % latency, "
+              f"{attn['peak_mb'] - base['peak_mb']:+.0f} MB peak memory, +{attn['params_m'] - base['params_m']:.2f} M params")
         for policy_type in ("dp3", "attention_dp3"):
             fp32, bf16 = runs[policy_type, "float32"], runs[policy_type, "bfloat16"]
             diff = np.abs(np.array(fp32["chunk"]) - np.array(bf16["chunk"]))
             print(f"{preset}: {policy_type} bf16 {bf16['latency_s']:.3f} s vs fp32 {fp32['latency_s']:.3f} s "
                   f"({fp32['latency_s'] / bf16['latency_s']:.2f}x); normalised action difference max {diff.max():.4f}, "
                   f"mean {diff.mean():.4f}")
+        if args.device == "cpu":
+            for policy_type in ("dp3", "attention_dp3"):
+                packed, single = runs[policy_type, "float32"], runs[policy_type, "float32-single"]
+                print(f"{preset}: {policy_type} fp32 packed weights {packed['latency_s']:.3f} s vs single copy "
+                      f"{single['latency_s']:.3f} s ({single['latency_s'] / packed['latency_s']:.2f}x), "
+                      f"+{packed['peak_mb'] - single['peak_mb']:.0f} MB peak memory")
         if preset == "dp3" and args.device == "cpu":
             gbs = read_bandwidth_gbs()
             weights_gb = base["params_m"] * 1e6 * 4 / 1e9

@@ -152,6 +152,9 @@ class AttentionDP3Config(PreTrainedConfig):
 
     # Inference precision: "float32" or "bfloat16" (halves the weight traffic that bounds CPU latency)
     inference_dtype: str = "float32"
+    # float32 CPU inference through MKL-packed copies of the U-Net's weights: faster chunks for more
+    # memory (see BENCHMARKS.md); false keeps a single copy of the weights.
+    cpu_packed_weights: bool = True
 
     # Training (DP3)
     optimizer_lr: float = 1e-4

@@ -110,13 +110,52 @@ class TriFieldEncoder(nn.Module):
         return self.fuse(torch.cat([enc(x) for enc, x in zip(self.encoders, inputs, strict=True)], dim=-1))
 
 
-class MatmulConv1d(nn.Conv1d):
+def _mkl_packing_available() -> bool:
+    return torch.backends.mkl.is_available() and hasattr(torch.ops.mkl, "_mkl_reorder_linear_weight")
+
+
+class _GemmInference:
+    """Matrix product of the convolutions below, with an MKL-packed weight for float32 CPU inference.
+
+    At batch 1 the U-Net's products are ``(4..16, K) x (K, N)`` with weights of up to 84 MB: PyTorch's
+    ``addmm`` repacks the whole weight on every call and streams it at about 13 GB/s on this project's
+    CPU, while MKL's pre-packed GEMM (what ``torch.compile`` uses on CPU) reaches about 21 GB/s. The
+    packed copy is built on the first inference call, rebuilt whenever the weight changes (an optimiser
+    step, ``load_state_dict``, ``.to()``) or the row count does, and is never saved or deep-copied. It
+    costs memory (about 1.4x the weight), so ``pack_weights=False`` turns it off. Weights under
+    ``PACK_MIN_WEIGHTS`` (4 MB, the size of this CPU's L2) are left alone: the small presets run from
+    cache, where packing measured slower.
+    """
+
+    PACK_MIN_WEIGHTS = 2**20
+    pack_weights: bool = False
+    _packed: tuple[tuple, Tensor] | None = None
+
+    def _matmul(self, rows: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        """``rows (M, K) @ weight (N, K)^T + bias``: ``(M, N)``."""
+        if not (self.pack_weights and rows.dtype == torch.float32 and not torch.is_grad_enabled()
+                and weight.numel() >= self.PACK_MIN_WEIGHTS and _mkl_packing_available()):
+            return nn.functional.linear(rows, weight, bias)
+        m = rows.shape[0]
+        key = (m, self.weight.data_ptr(), self.weight._version)
+        if self._packed is None or self._packed[0] != key:
+            self._packed = None  # free the stale copy before packing a new one
+            self._packed = (key, torch.ops.mkl._mkl_reorder_linear_weight(weight.contiguous(), m))
+        return torch.ops.mkl._mkl_linear(rows.contiguous(), self._packed[1], weight, bias, m)
+
+    def __getstate__(self):
+        state = super().__getstate__()
+        return {**state, "_packed": None}
+
+
+class MatmulConv1d(_GemmInference, nn.Conv1d):
     """``nn.Conv1d`` that runs as unfold + one matrix product on CPU (same parameters and state dict).
 
     Written here because no library offers it: PyTorch's CPU ``conv1d`` has no fast bfloat16 path at
     DP3's shapes (batch 1, 4-16 time steps, up to 2048 x 2048 x 5 kernels: 2.5 s per 10-step chunk of the
     default U-Net on this project's CPU, against 0.45 s through the GEMM, which uses the CPU's bf16
-    matrix units). In float32 both forms cost the same (about 0.9 s). Results match ``nn.Conv1d``.
+    matrix units), and a GEMM can use a pre-packed weight (see :class:`_GemmInference`). Results match
+    ``nn.Conv1d``.
     """
 
     def forward(self, x: Tensor) -> Tensor:
@@ -124,23 +163,55 @@ class MatmulConv1d(nn.Conv1d):
             return super().forward(x)
         (k,), (stride,), (pad,) = self.kernel_size, self.stride, self.padding
         columns = nn.functional.pad(x, (pad, pad)).unfold(2, k, stride)  # (B, C, L_out, k)
-        columns = columns.permute(0, 2, 1, 3).reshape(x.shape[0], columns.shape[2], -1)  # (B, L_out, C * k)
-        out = nn.functional.linear(columns, self.weight.reshape(self.out_channels, -1), self.bias)
-        return out.transpose(1, 2)
+        length = columns.shape[2]
+        columns = columns.permute(0, 2, 1, 3).reshape(x.shape[0] * length, -1)  # (B * L_out, C * k)
+        out = self._matmul(columns, self.weight.reshape(self.out_channels, -1), self.bias)
+        return out.reshape(x.shape[0], length, self.out_channels).transpose(1, 2)
 
 
-def _use_matmul_convs(module: nn.Module) -> None:
-    """Replace every ``nn.Conv1d`` below ``module`` by a :class:`MatmulConv1d` with the same weights."""
+class MatmulConvTranspose1d(_GemmInference, nn.ConvTranspose1d):
+    """``nn.ConvTranspose1d`` as one matrix product + ``fold`` on CPU (same parameters and state dict).
+
+    Written here for the same reason as :class:`MatmulConv1d`: PyTorch's CPU transposed convolution
+    (``slow_conv_transpose2d``) reads the U-Net's 1024 x 1024 x 4 up-sampling kernels at about 4 GB/s.
+    Every input step ``s`` contributes ``x[:, s] @ W`` (``C_out x k`` values) to output steps
+    ``s * stride - padding + 0..k-1``; ``fold`` sums those overlapping contributions.
+    """
+
+    def forward(self, x: Tensor, output_size: list[int] | None = None) -> Tensor:
+        if (x.device.type != "cpu" or output_size is not None or self.groups != 1 or self.dilation != (1,)
+                or self.padding_mode != "zeros"):
+            return super().forward(x, output_size)
+        (k,), (stride,), (pad,), (extra,) = self.kernel_size, self.stride, self.padding, self.output_padding
+        batch, _, length = x.shape
+        rows = x.transpose(1, 2).reshape(batch * length, self.in_channels)  # (B * L, C_in)
+        weight = self.weight.reshape(self.in_channels, self.out_channels * k).t()  # (C_out * k, C_in)
+        contributions = self._matmul(rows, weight, None).reshape(batch, length, -1).transpose(1, 2)
+        full = (length - 1) * stride + k
+        out = nn.functional.fold(contributions, (1, full + extra), (1, k), stride=(1, stride))  # (B, C_out, 1, .)
+        out = out[:, :, 0, pad : full + extra - pad]
+        return out + self.bias[:, None] if self.bias is not None else out
+
+
+def _use_matmul_convs(module: nn.Module, pack_weights: bool) -> None:
+    """Replace every ``nn.Conv1d`` / ``nn.ConvTranspose1d`` below ``module`` by its GEMM form (same weights)."""
     for name, child in module.named_children():
         if type(child) is nn.Conv1d:
             fast = MatmulConv1d(
                 child.in_channels, child.out_channels, child.kernel_size, child.stride, child.padding,
                 child.dilation, child.groups, child.bias is not None, child.padding_mode,
             )
-            fast.load_state_dict(child.state_dict())
-            setattr(module, name, fast)
+        elif type(child) is nn.ConvTranspose1d:
+            fast = MatmulConvTranspose1d(
+                child.in_channels, child.out_channels, child.kernel_size, child.stride, child.padding,
+                child.output_padding, child.groups, child.bias is not None, child.dilation, child.padding_mode,
+            )
         else:
-            _use_matmul_convs(child)
+            _use_matmul_convs(child, pack_weights)
+            continue
+        fast.load_state_dict(child.state_dict())
+        fast.pack_weights = pack_weights
+        setattr(module, name, fast)
 
 
 class AttentionDP3Model(nn.Module):
@@ -175,7 +246,7 @@ class AttentionDP3Model(nn.Module):
             )
             cond_per_step += config.field_feature_dim
         self.unet = DiffusionConditionalUnet1d(config, global_cond_dim=cond_per_step * config.n_obs_steps)
-        _use_matmul_convs(self.unet)
+        _use_matmul_convs(self.unet, config.cpu_packed_weights)
         self.noise_scheduler = DDIMScheduler(
             num_train_timesteps=config.num_train_timesteps,
             beta_start=config.beta_start,
@@ -313,7 +384,13 @@ class AttentionDP3Policy(PreTrainedPolicy):
         if self.config.inference_dtype != "bfloat16":
             return model.unet
         if "bf16_unet" not in self._inference_cache:
-            unet = copy.deepcopy(model.unet).to(torch.bfloat16).eval()
+            # Deep-copy with every float tensor already cast, so no second float32 copy is ever made.
+            memo = {
+                id(t): t.detach().to(torch.bfloat16) if t.is_floating_point() else t.detach().clone()
+                for t in (*model.unet.parameters(), *model.unet.buffers())
+            }
+            memo.update({id(p): nn.Parameter(memo[id(p)], requires_grad=False) for p in model.unet.parameters()})
+            unet = copy.deepcopy(model.unet, memo).eval()
             # LeRobot's sinusoidal step embedding always returns float32: cast it for the bf16 layers.
             unet.diffusion_step_encoder.insert(1, _CastTo(torch.bfloat16))
             self._inference_cache["bf16_unet"] = unet

@@ -117,9 +117,9 @@ def test_select_action_uses_the_executed_part_of_the_chunk():
     obs = {k: v[:, -1] for k, v in batch(b=1).items() if k != "action"}
     first = policy.select_action(obs, noise=noise)
     policy.reset()
-    trajectory = policy.model.conditional_sample(
-        1, policy.model._prepare_global_conditioning({k: v.unsqueeze(1).expand(-1, 2, *v.shape[1:]) for k, v in obs.items()}), noise
-    )
+    stacked = {k: v.unsqueeze(1).expand(-1, 2, *v.shape[1:]) for k, v in obs.items()}
+    with torch.no_grad():
+        trajectory = policy.model.conditional_sample(1, policy.model._prepare_global_conditioning(stacked), noise)
     assert torch.allclose(first, trajectory[:, 1])  # index n_obs_steps - 1
 
 
@@ -269,10 +269,91 @@ def test_matmul_conv_equals_torch_conv(cin, cout, kernel, stride, padding):
         assert torch.allclose(grad_fast, torch.autograd.grad(conv(x).sum(), x)[0], atol=1e-5)
 
 
-def test_unet_uses_matmul_convs_with_unchanged_state_dict_keys():
+@pytest.mark.parametrize(
+    "cin, cout, kernel, stride, padding, output_padding",
+    [(16, 16, 4, 2, 1, 0), (6, 10, 3, 1, 1, 0), (8, 4, 4, 2, 1, 1), (5, 7, 5, 3, 0, 0)],
+)
+def test_matmul_conv_transpose_equals_torch(cin, cout, kernel, stride, padding, output_padding):
+    from lerobot_attention_dp3.modeling_attention_dp3 import MatmulConvTranspose1d
+
+    conv = torch.nn.ConvTranspose1d(cin, cout, kernel, stride, padding, output_padding)
+    fast = MatmulConvTranspose1d(cin, cout, kernel, stride, padding, output_padding)
+    fast.load_state_dict(conv.state_dict())
+    for length in (8, 4, 1):
+        x = torch.randn(2, cin, length, requires_grad=True)
+        assert fast(x).shape == conv(x).shape
+        assert torch.allclose(fast(x), conv(x), atol=1e-5)
+        grad_fast = torch.autograd.grad(fast(x).sum(), x)[0]
+        assert torch.allclose(grad_fast, torch.autograd.grad(conv(x).sum(), x)[0], atol=1e-5)
+
+
+@pytest.mark.skipif(not torch.backends.mkl.is_available(), reason="MKL-packed weights need an MKL build of torch")
+def test_packed_weights_follow_weight_updates_and_stay_out_of_copies():
+    import copy
+
     from lerobot_attention_dp3.modeling_attention_dp3 import MatmulConv1d
+
+    conv = torch.nn.Conv1d(32, 64, 5, 1, 2)
+    fast = MatmulConv1d(32, 64, 5, 1, 2)
+    fast.load_state_dict(conv.state_dict())
+    fast.pack_weights = True
+    fast.PACK_MIN_WEIGHTS = 0  # this test's weight is small; the policy packs only large ones
+    x = torch.randn(1, 32, 16)
+    with torch.no_grad():
+        assert torch.allclose(fast(x), conv(x), atol=1e-5)
+        assert fast._packed is not None
+        packed = fast._packed[1]
+        assert torch.allclose(fast(x), conv(x), atol=1e-5) and fast._packed[1] is packed  # reused
+        # An optimiser-style in-place update and a state-dict load both invalidate the packed copy.
+        fast.weight.mul_(-2.0)
+        conv.weight.mul_(-2.0)
+        assert torch.allclose(fast(x), conv(x), atol=1e-4)
+        conv.weight.normal_()
+        fast.load_state_dict(conv.state_dict())
+        assert torch.allclose(fast(x), conv(x), atol=1e-4)
+        # Another row count repacks rather than multiplying with the wrong layout.
+        x3 = torch.randn(3, 32, 8)
+        assert torch.allclose(fast(x3), conv(x3), atol=1e-4)
+    assert set(fast.state_dict()) == {"weight", "bias"}
+    assert copy.deepcopy(fast)._packed is None and fast._packed is not None
+    # Training (gradients on) never uses the packed copy.
+    x.requires_grad_(True)
+    torch.autograd.grad(fast(x).sum(), x)
+
+
+@pytest.mark.skipif(not torch.backends.mkl.is_available(), reason="MKL-packed weights need an MKL build of torch")
+def test_packed_and_unpacked_policies_give_the_same_actions(monkeypatch):
+    from lerobot_attention_dp3.modeling_attention_dp3 import _GemmInference
+
+    monkeypatch.setattr(_GemmInference, "PACK_MIN_WEIGHTS", 0)  # pack the tiny preset's layers too
+    torch.manual_seed(0)
+    packed = DP3Policy(config(DP3Config)).eval()
+    plain = DP3Policy(config(DP3Config, cpu_packed_weights=False)).eval()
+    plain.load_state_dict(packed.state_dict())
+    noise = torch.randn(2, 16, ACTION_DIM)
+    a = packed.predict_action_chunk(batch(), noise=noise)
+    b = plain.predict_action_chunk(batch(), noise=noise)
+    layers = [m for m in packed.model.unet.modules() if isinstance(m, _GemmInference)]
+    assert all(m._packed is not None for m in layers)
+    assert not any(m._packed is not None for m in plain.model.unet.modules() if isinstance(m, _GemmInference))
+    assert torch.allclose(a, b, atol=1e-4)
+
+
+def test_bf16_unet_holds_no_float32_weights():
+    policy = AttentionDP3Policy(config(inference_dtype="bfloat16")).eval()
+    unet = policy._unet_for_inference(policy.model)
+    assert {p.dtype for p in unet.parameters()} == {torch.bfloat16}
+    assert not any(p.requires_grad for p in unet.parameters())
+    assert {p.dtype for p in policy.model.unet.parameters()} == {torch.float32}
+    assert all(p.data_ptr() != q.data_ptr() for p, q in zip(unet.parameters(), policy.model.unet.parameters()))
+
+
+def test_unet_uses_matmul_convs_with_unchanged_state_dict_keys():
+    from lerobot_attention_dp3.modeling_attention_dp3 import MatmulConv1d, MatmulConvTranspose1d
 
     policy = DP3Policy(config(DP3Config))
     convs = [m for m in policy.model.unet.modules() if isinstance(m, torch.nn.Conv1d)]
     assert convs and all(isinstance(m, MatmulConv1d) for m in convs)
+    upsampling = [m for m in policy.model.unet.modules() if isinstance(m, torch.nn.ConvTranspose1d)]
+    assert upsampling and all(isinstance(m, MatmulConvTranspose1d) for m in upsampling)
     assert all(".weight" in k or ".bias" in k or "workspace" in k or "ema_updates" in k for k in policy.model.state_dict())

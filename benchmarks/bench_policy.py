@@ -37,6 +37,16 @@ def read_bandwidth_gbs(size_mb: int = 1024, repeats: int = 5) -> float:
     return a.numel() * 4 / best / 1e9
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident memory, MB. ``VmHWM`` rather than ``ru_maxrss``: on Linux a child's
+    ``ru_maxrss`` keeps the parent's peak across ``exec``."""
+    try:
+        with open("/proc/self/status") as status:
+            return next(int(line.split()[1]) for line in status if line.startswith("VmHWM:")) / 1024
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def measure(policy_type: str, preset: str, dtype: str, device: str, repeats: int) -> dict:
     sys.path.insert(0, "tests")
     from test_modeling import ACTION_DIM, batch, config
@@ -64,7 +74,7 @@ def measure(policy_type: str, preset: str, dtype: str, device: str, repeats: int
         if i:
             times.append(time.perf_counter() - start)
     chunk = policy.predict_action_chunk(obs, noise=noise).cpu()
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak = peak_rss_mb()
     if device == "cuda":
         peak = torch.cuda.max_memory_allocated() / 2**20
     return {

@@ -212,7 +212,7 @@ def run(args: argparse.Namespace) -> dict:
             name = variant if len(args.masks) == 1 or variant == "dp3" else f"{variant} / {mask}"
             results[name] = evaluate_variant(checkpoint, mask, output / "eval" / f"{variant}__{mask.replace(':', '')}.json", args)
     summary = summarise(results, args.levels)
-    meta = {k: v for k, v in vars(args).items() if k != "func"}
+    meta = {k: v for k, v in vars(args).items() if k not in ("func", "output")}  # no machine paths
     (output / "results.json").write_text(json.dumps({"config": meta, "results": summary}, indent=2) + "\n")
     table = markdown_table(summary, args.levels)
     (output / "results.md").write_text(table)
@@ -230,9 +230,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3, 4, 5])
     p.add_argument("--episodes", type=int, default=10, help="scripted demonstrations (the paper: 10)")
     p.add_argument("--eval-episodes", type=int, default=50, help="evaluation episodes per level")
-    p.add_argument("--steps", type=int, default=3000, help="training steps per policy")
-    p.add_argument("--save-freq", type=int, default=1000)
-    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument(
+        "--steps", type=int, default=1200,
+        help="training steps per policy (the default fits the whole run in two hours on a 2-core CPU)",
+    )
+    p.add_argument("--save-freq", type=int, default=600)
+    p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--unet-preset", default="small", help="small on CPU; dp3 for the paper's U-Net on a GPU")
     p.add_argument("--num-points", type=int, default=512, help="DP3 uses 512 in simulation")
     p.add_argument("--width", type=int, default=320)

@@ -84,6 +84,19 @@ def test_late_fusion_has_one_encoder_per_field():
     assert geometric.model.field_encoder.encoders[0].mlp[0].in_features == 4
 
 
+def test_scalar_field_encoders_cannot_see_where_the_target_is():
+    """With scalar fields and max-pooling, z_attn depends on the set of field values, not on which
+    points carry them: moving the target's fields to other points leaves it unchanged. The geometric
+    encoder (our extension) sees xyz and does change."""
+    torch.manual_seed(0)
+    fields, xyz = torch.rand(2, N, 3), torch.rand(2, N, 3) * 2 - 1
+    moved = fields[:, torch.randperm(N)]
+    for encoder_type, changes in (("scalar", False), ("geometric", True)):
+        encoder = AttentionDP3Policy(config(field_encoder=encoder_type)).model.field_encoder
+        same = torch.allclose(encoder(fields, xyz), encoder(moved, xyz), atol=1e-6)
+        assert same != changes, encoder_type
+
+
 def test_fields_change_the_conditioning_but_dp3_ignores_them():
     attn = AttentionDP3Policy(config())
     b1, b2 = batch(), batch()

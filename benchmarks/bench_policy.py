@@ -133,7 +133,7 @@ def main() -> None:
                 packed, single = runs[policy_type, "float32"], runs[policy_type, "float32-single"]
                 print(f"{preset}: {policy_type} fp32 packed weights {packed['latency_s']:.3f} s vs single copy "
                       f"{single['latency_s']:.3f} s ({single['latency_s'] / packed['latency_s']:.2f}x), "
-                      f"+{packed['peak_mb'] - single['peak_mb']:.0f} MB peak memory")
+                      f"{packed['peak_mb'] - single['peak_mb']:+.0f} MB peak memory")
         if preset == "dp3" and args.device == "cpu":
             gbs = read_bandwidth_gbs()
             weights_gb = base["params_m"] * 1e6 * 4 / 1e9

@@ -110,8 +110,8 @@ class TriFieldEncoder(nn.Module):
         return self.fuse(torch.cat([enc(x) for enc, x in zip(self.encoders, inputs, strict=True)], dim=-1))
 
 
-def _mkl_packing_available() -> bool:
-    return torch.backends.mkl.is_available() and hasattr(torch.ops.mkl, "_mkl_reorder_linear_weight")
+# Whether this torch build has MKL's pre-packed GEMM (x86 wheels do; ARM and macOS builds do not).
+_MKL_PACKING = torch.backends.mkl.is_available() and hasattr(torch.ops.mkl, "_mkl_reorder_linear_weight")
 
 
 class _GemmInference:
@@ -134,7 +134,7 @@ class _GemmInference:
     def _matmul(self, rows: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
         """``rows (M, K) @ weight (N, K)^T + bias``: ``(M, N)``."""
         if not (self.pack_weights and rows.dtype == torch.float32 and not torch.is_grad_enabled()
-                and weight.numel() >= self.PACK_MIN_WEIGHTS and _mkl_packing_available()):
+                and weight.numel() >= self.PACK_MIN_WEIGHTS and _MKL_PACKING):
             return nn.functional.linear(rows, weight, bias)
         m = rows.shape[0]
         key = (m, self.weight.data_ptr(), self.weight._version)

@@ -16,7 +16,6 @@ import argparse
 import statistics
 
 import numpy as np
-import torch
 from lerobot.processor import TransitionKey
 
 from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS
@@ -24,18 +23,13 @@ from lerobot_attention_dp3.processor_attention_dp3 import AttentionDP3Observatio
 from lerobot_attention_dp3.segmentation import HsvSegmenter
 from lerobot_attention_dp3.sim.benchmark import HSV_TARGET, WORKSPACE_MAX, WORKSPACE_MIN
 from lerobot_attention_dp3.sim.env import SO101ClutterPickEnv
-from lerobot_attention_dp3.sim.evaluate import evaluation_seeds
+from lerobot_attention_dp3.sim.evaluate import evaluation_seeds, policy_observation
 
 
 def lifted_target_points(step: AttentionDP3ObservationProcessorStep, frame: dict[str, np.ndarray]) -> int:
-    """Number of sampled points whose targetness is 1 for one rendered frame."""
-    cam = step.camera
-    depth = torch.from_numpy(frame[f"observation.images.{cam}_depth"].astype(np.int32)).to(torch.uint16)
-    mask = torch.from_numpy(frame[f"observation.images.{cam}_mask"])
-    observation = {
-        f"observation.images.{cam}_depth": depth.permute(2, 0, 1)[None],
-        f"observation.images.{cam}_mask": mask.permute(2, 0, 1)[None],
-    }
+    """Number of sampled points whose targetness is 1 for one rendered frame, handed over as the
+    evaluation hands it to a policy."""
+    observation = policy_observation(frame)
     out = step({TransitionKey.OBSERVATION: observation, TransitionKey.ACTION: None})[TransitionKey.OBSERVATION]
     return int((out[OBS_ATTENTION_FIELDS][0, :, 0] > 0.5).sum())
 
@@ -67,8 +61,8 @@ def main() -> None:
             for seed in evaluation_seeds(args.episodes):
                 env.reset(seed=seed, options={"num_distractors": level})
                 frame = env.render_observation()
-                truth = frame["observation.images.front_mask"][..., 0] > 127
-                guess = hsv.segment_frame(frame["observation.images.front"])
+                truth = frame[f"observation.images.{env.camera.name}_mask"][..., 0] > 127
+                guess = hsv.segment_frame(frame[f"observation.images.{env.camera.name}"])
                 pixels.append(truth.mean())
                 ious.append((truth & guess).sum() / max(1, (truth | guess).sum()))
                 plain.append(lifted_target_points(steps[0.0], frame))

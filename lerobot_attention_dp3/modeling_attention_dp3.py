@@ -361,8 +361,9 @@ class AttentionDP3Policy(PreTrainedPolicy):
         # inference never holds two copies of the weights.
         self.ema_model: AttentionDP3Model | None = None
         self._ema_schedule = EMAModel([], decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power)
-        # Derived inference weights (a bf16 U-Net), kept out of the module tree and the state dict.
-        self._inference_cache: dict[str, nn.Module] = {}
+        # Derived inference weights (the bf16 U-Net, with the key of the weights it was made from), kept
+        # out of the module tree and the state dict.
+        self._inference_cache: dict[str, tuple[tuple, nn.Module]] = {}
         self.reset()
 
     @property
@@ -381,20 +382,27 @@ class AttentionDP3Policy(PreTrainedPolicy):
         return self.ema_model if self.ema_model is not None else self.model
 
     def _unet_for_inference(self, model: AttentionDP3Model) -> nn.Module:
+        """``model.unet``, or for ``inference_dtype="bfloat16"`` its bfloat16 copy.
+
+        The copy is rebuilt whenever a U-Net weight changes (an optimiser or EMA step,
+        ``load_state_dict``, ``.to()``): it is keyed on every tensor's storage and version counter.
+        """
         if self.config.inference_dtype != "bfloat16":
             return model.unet
-        if "bf16_unet" not in self._inference_cache:
+        tensors = (*model.unet.parameters(), *model.unet.buffers())
+        key = tuple((t.data_ptr(), t._version) for t in tensors)
+        cached = self._inference_cache.get("bf16_unet")
+        if cached is None or cached[0] != key:
+            self._inference_cache.pop("bf16_unet", None)  # free the stale copy first
             # Deep-copy with every float tensor already cast, so no second float32 copy is ever made.
-            memo = {
-                id(t): t.detach().to(torch.bfloat16) if t.is_floating_point() else t.detach().clone()
-                for t in (*model.unet.parameters(), *model.unet.buffers())
-            }
+            memo = {id(t): t.detach().to(torch.bfloat16) if t.is_floating_point() else t.detach().clone()
+                    for t in tensors}
             memo.update({id(p): nn.Parameter(memo[id(p)], requires_grad=False) for p in model.unet.parameters()})
             unet = copy.deepcopy(model.unet, memo).eval()
             # LeRobot's sinusoidal step embedding always returns float32: cast it for the bf16 layers.
             unet.diffusion_step_encoder.insert(1, _CastTo(torch.bfloat16))
-            self._inference_cache["bf16_unet"] = unet
-        return self._inference_cache["bf16_unet"]
+            self._inference_cache["bf16_unet"] = (key, unet)
+        return self._inference_cache["bf16_unet"][1]
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
@@ -467,10 +475,10 @@ class AttentionDP3Policy(PreTrainedPolicy):
             ema, live = list(self.ema_model.parameters()), list(self.model.parameters())
             torch._foreach_lerp_(ema, live, 1.0 - decay)
             self.ema_model.ema_updates.copy_(self.model.ema_updates)
-        self._inference_cache.clear()
+        self._inference_cache.clear()  # stale now: free it rather than wait for the next inference call
 
     def _apply(self, fn, *args, **kwargs):
-        # A device or dtype move invalidates the derived inference weights.
+        # A device or dtype move makes the derived inference weights stale: free them.
         getattr(self, "_inference_cache", {}).clear()
         return super()._apply(fn, *args, **kwargs)
 

@@ -370,3 +370,15 @@ def test_unet_uses_matmul_convs_with_unchanged_state_dict_keys():
     upsampling = [m for m in policy.model.unet.modules() if isinstance(m, torch.nn.ConvTranspose1d)]
     assert upsampling and all(isinstance(m, MatmulConvTranspose1d) for m in upsampling)
     assert all(".weight" in k or ".bias" in k or "workspace" in k or "ema_updates" in k for k in policy.model.state_dict())
+
+
+def test_bf16_copy_follows_load_state_dict():
+    torch.manual_seed(0)
+    policy = DP3Policy(config(DP3Config, inference_dtype="bfloat16")).eval()
+    other = DP3Policy(config(DP3Config, inference_dtype="bfloat16")).eval()
+    noise = torch.randn(2, 16, ACTION_DIM)
+    before = policy.predict_action_chunk(batch(), noise=noise)
+    policy.load_state_dict(other.state_dict())
+    after = policy.predict_action_chunk(batch(), noise=noise)
+    assert not torch.allclose(before, after)
+    assert torch.equal(after, other.predict_action_chunk(batch(), noise=noise))

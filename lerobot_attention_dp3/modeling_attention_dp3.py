@@ -18,12 +18,16 @@ from __future__ import annotations
 import copy
 import logging
 from collections import deque
+from contextlib import contextmanager
 
 import torch
 from diffusers.schedulers.scheduling_ddim import DDIMScheduler
 from diffusers.training_utils import EMAModel
 from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
-from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUnet1d
+from lerobot.policies.diffusion.modeling_diffusion import (
+    DiffusionConditionalResidualBlock1d,
+    DiffusionConditionalUnet1d,
+)
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_STATE
@@ -214,6 +218,70 @@ def _use_matmul_convs(module: nn.Module, pack_weights: bool) -> None:
         setattr(module, name, fast)
 
 
+class FiLMSchedule:
+    """The U-Net conditioning vectors ``(S, B, D)`` of one sampling run's ``S`` steps; ``step`` is the
+    step of the next U-Net call, set by the sampling loop."""
+
+    def __init__(self, conds: Tensor):
+        self.conds = conds
+        self.step = 0
+        self._valid: bool | None = None
+
+    def serves(self, cond: Tensor) -> bool:
+        """Whether the precomputed rows answer ``cond`` ``(B, D)``, the U-Net's conditioning this call.
+
+        The first call compares values (once per run: on a GPU each comparison waits for the device);
+        if the U-Net built its vector differently, the whole run falls back to computing as usual.
+        """
+        if self._valid is None:
+            self._valid = cond.shape == self.conds[self.step].shape and torch.equal(cond, self.conds[self.step])
+            if not self._valid:
+                logger.warning("The U-Net's FiLM conditioning differs from the precomputed one; computing it per step.")
+        return self._valid
+
+
+class FiLMEncoder(nn.Sequential):
+    """A residual block's FiLM encoder (LeRobot's ``Mish`` + ``Linear``, same state dict) that can serve a
+    whole sampling run from one matrix product.
+
+    DDIM step ``s`` conditions every block on ``c_s = [step_embedding(t_s), global_cond]``, all known
+    before sampling starts. Inside :func:`film_schedule` each encoder evaluates every ``c_s`` at once (one
+    pass over its weight per chunk instead of one per step: 44 MB a step at DP3's U-Net) and step ``s``
+    takes its row.
+    """
+
+    schedule: FiLMSchedule | None = None
+    _rows: Tensor | None = None
+
+    def forward(self, cond: Tensor) -> Tensor:
+        if self.schedule is not None and self.schedule.serves(cond):
+            return self._rows[self.schedule.step]
+        return super().forward(cond)
+
+
+@contextmanager
+def film_schedule(unet: nn.Module, conds: Tensor):
+    """Within the block, ``unet``'s FiLM encoders answer step ``schedule.step`` of ``conds`` ``(S, B, D)``
+    from rows computed here, one product per encoder. Yields the :class:`FiLMSchedule`."""
+    schedule = FiLMSchedule(conds)
+    encoders = [m for m in unet.modules() if isinstance(m, FiLMEncoder)]
+    for encoder in encoders:
+        encoder._rows = nn.Sequential.forward(encoder, conds.flatten(0, 1)).unflatten(0, conds.shape[:2])
+        encoder.schedule = schedule
+    try:
+        yield schedule
+    finally:
+        for encoder in encoders:
+            encoder.schedule, encoder._rows = None, None
+
+
+def _use_film_encoders(unet: nn.Module) -> None:
+    """Make every residual block's ``cond_encoder`` a :class:`FiLMEncoder` (same modules and weights)."""
+    for block in unet.modules():
+        if isinstance(block, DiffusionConditionalResidualBlock1d):
+            block.cond_encoder = FiLMEncoder(*block.cond_encoder)
+
+
 class AttentionDP3Model(nn.Module):
     """Observation encoders + conditional U-Net + DDIM: the whole denoising model.
 
@@ -247,6 +315,7 @@ class AttentionDP3Model(nn.Module):
             cond_per_step += config.field_feature_dim
         self.unet = DiffusionConditionalUnet1d(config, global_cond_dim=cond_per_step * config.n_obs_steps)
         _use_matmul_convs(self.unet, config.cpu_packed_weights)
+        _use_film_encoders(self.unet)
         self.noise_scheduler = DDIMScheduler(
             num_train_timesteps=config.num_train_timesteps,
             beta_start=config.beta_start,
@@ -295,10 +364,15 @@ class AttentionDP3Model(nn.Module):
         )
         scheduler = copy.copy(self.noise_scheduler)
         scheduler.set_timesteps(self.config.num_inference_steps)
-        for t in scheduler.timesteps:
-            timestep = torch.full((batch_size,), int(t), dtype=torch.long, device=sample.device)
-            model_output = self.unet(sample, timestep, global_cond=global_cond)
-            sample = scheduler.step(model_output, t, sample).prev_sample
+        timesteps = [torch.full((batch_size,), int(t), dtype=torch.long, device=sample.device)
+                     for t in scheduler.timesteps]
+        # Every step's conditioning, built as the U-Net's forward builds it: [step embedding, global_cond].
+        conds = torch.stack([torch.cat([self.unet.diffusion_step_encoder(t), global_cond], dim=-1) for t in timesteps])
+        with film_schedule(self.unet, conds) as film:
+            for step, (t, timestep) in enumerate(zip(scheduler.timesteps, timesteps, strict=True)):
+                film.step = step
+                model_output = self.unet(sample, timestep, global_cond=global_cond)
+                sample = scheduler.step(model_output, t, sample).prev_sample
         return sample
 
     def generate_actions(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:

@@ -372,6 +372,50 @@ def test_unet_uses_matmul_convs_with_unchanged_state_dict_keys():
     assert all(".weight" in k or ".bias" in k or "workspace" in k or "ema_updates" in k for k in policy.model.state_dict())
 
 
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_film_encoders_run_once_per_chunk_and_match_step_by_step_sampling(dtype, monkeypatch):
+    import contextlib
+    from types import SimpleNamespace
+
+    from lerobot_attention_dp3 import modeling_attention_dp3 as modeling
+
+    torch.manual_seed(0)
+    policy = DP3Policy(config(DP3Config, inference_dtype=dtype)).eval()
+    unet = policy._unet_for_inference(policy.model)
+    linears = [m for m in unet.modules() if isinstance(m, modeling.FiLMEncoder)]
+    blocks = [m for m in unet.modules() if isinstance(m, modeling.DiffusionConditionalResidualBlock1d)]
+    assert linears and len(linears) == len(blocks)
+    calls = []
+    for encoder in linears:
+        encoder[1].register_forward_hook(lambda module, args, out: calls.append(args[0].shape[0]))
+    noise = torch.randn(2, 16, ACTION_DIM)
+    scheduled = policy.predict_action_chunk(batch(), noise=noise)
+    # One product per encoder for the whole chunk, over the 10 DDIM steps x batch 2 rows.
+    assert calls == [10 * 2] * len(linears)
+    calls.clear()
+    monkeypatch.setattr(modeling, "film_schedule", lambda unet, conds: contextlib.nullcontext(SimpleNamespace()))
+    stepwise = policy.predict_action_chunk(batch(), noise=noise)
+    assert calls == [2] * len(linears) * 10
+    assert torch.allclose(scheduled, stepwise, atol=1e-5 if dtype == "float32" else 1e-2)
+
+
+def test_film_schedule_falls_back_when_the_unet_builds_other_conditioning(caplog):
+    from lerobot_attention_dp3.modeling_attention_dp3 import film_schedule
+
+    torch.manual_seed(0)
+    model = DP3Policy(config(DP3Config)).eval().model
+    step_dim = model.unet.diffusion_step_encoder[-1].out_features
+    global_dim = model.unet.down_modules[0][0].cond_encoder[1].in_features - step_dim
+    known, global_cond = torch.randn(3, 1, step_dim + global_dim), torch.randn(1, global_dim)
+    x = torch.randn(1, 16, ACTION_DIM)
+    with torch.no_grad():
+        expected = model.unet(x, torch.tensor([7]), global_cond=global_cond)
+        with film_schedule(model.unet, known):
+            got = model.unet(x, torch.tensor([7]), global_cond=global_cond)
+    assert torch.equal(expected, got)
+    assert "computing it per step" in caplog.text
+
+
 def test_bf16_copy_follows_load_state_dict():
     torch.manual_seed(0)
     policy = DP3Policy(config(DP3Config, inference_dtype="bfloat16")).eval()

@@ -4,8 +4,9 @@ fp32 runs twice on CPU: with MKL-packed weights (``cpu_packed_weights``, the def
 copy of the weights (``float32-single``).
 
 Each configuration runs in its own subprocess (clean peak-memory figures). For each it prints the median
-latency of a chunk-producing ``select_action`` call (batch 1, preprocessed observation, 10 DDIM steps)
-and the process's peak resident memory. For the default U-Net it also measures this machine's memory
+latency of a chunk-producing ``select_action`` call (batch 1, preprocessed observation, 10 DDIM steps),
+the fastest such call (less exposed to a shared machine's bursts of noise) and the process's peak
+resident memory. For the default U-Net it also measures this machine's memory
 read bandwidth and the floor it implies (fp32 weights streamed once per denoising step), and the action
 difference bf16 inference causes for the same noise.
 
@@ -80,7 +81,7 @@ def measure(policy_type: str, preset: str, dtype: str, device: str, repeats: int
     return {
         "policy": policy_type, "preset": preset, "dtype": dtype, "device": device,
         "params_m": sum(p.numel() for p in policy.model.parameters()) / 1e6,
-        "latency_s": statistics.median(times), "peak_mb": peak, "chunk": chunk.tolist(), "action": action.tolist(),
+        "latency_s": statistics.median(times), "fastest_s": min(times), "peak_mb": peak, "chunk": chunk.tolist(), "action": action.tolist(),
     }
 
 
@@ -116,11 +117,14 @@ def main() -> None:
             r = dict(results[0])
             r["latency_s"] = statistics.median(x["latency_s"] for x in results)
             r["peak_mb"] = statistics.median(x["peak_mb"] for x in results)
+            r["fastest_s"] = min(x["fastest_s"] for x in results)
             runs[key] = r
             print(f"{preset:6s} {key[0]:14s} {key[1]:14s} {r['params_m']:8.2f} M params  chunk {r['latency_s']:.3f} s "
-                  f"(runs {', '.join(f'{x['latency_s']:.3f}' for x in results)})  {mem} {r['peak_mb']:.0f}")
+                  f"(runs {', '.join(f'{x['latency_s']:.3f}' for x in results)}; fastest {r['fastest_s']:.3f})  "
+                  f"{mem} {r['peak_mb']:.0f}")
         base, attn = runs["dp3", "float32"], runs["attention_dp3", "float32"]
-        print(f"{preset}: attention branch {(attn['latency_s'] / base['latency_s'] - 1) * 100:+.1f} % latency, "
+        print(f"{preset}: attention branch {(attn['latency_s'] / base['latency_s'] - 1) * 100:+.1f} % latency "
+              f"({(attn['fastest_s'] / base['fastest_s'] - 1) * 100:+.1f} % fastest chunk), "
               f"{attn['peak_mb'] - base['peak_mb']:+.0f} MB peak memory, +{attn['params_m'] - base['params_m']:.2f} M params")
         for policy_type in ("dp3", "attention_dp3"):
             fp32, bf16 = runs[policy_type, "float32"], runs[policy_type, "bfloat16"]

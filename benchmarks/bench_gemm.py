@@ -1,0 +1,83 @@
+"""Where a chunk's time goes at DP3's U-Net: the convolutions' matrix products, shape by shape.
+
+Records every matrix product of the U-Net's convolutions during one denoising step (batch 1), replays
+them (same rows, same weights, same packed copies) and prints the time and weight bandwidth of each
+shape next to this machine's read bandwidth. The sum, times 10 steps, is the part of a chunk that only
+faster matrix products can shorten; the rest of ``bench_policy.py``'s chunk time is everything else.
+
+    python benchmarks/bench_gemm.py [--dtype float32|bfloat16] [--repeats 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from bench_policy import read_bandwidth_gbs  # noqa: E402
+from test_modeling import ACTION_DIM, batch, config  # noqa: E402
+
+from lerobot_attention_dp3 import DP3Config, DP3Policy  # noqa: E402
+from lerobot_attention_dp3.modeling_attention_dp3 import _GemmInference  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    parser.add_argument("--repeats", type=int, default=7)
+    args = parser.parse_args()
+    policy = DP3Policy(config(DP3Config, unet_preset="dp3", inference_dtype=args.dtype, num_points=1024)).eval()
+    obs = {k: v[:1, -1] for k, v in batch(b=1).items() if k != "action"}
+    noise = torch.randn(1, 16, ACTION_DIM)
+    policy.select_action(obs, noise=noise)  # builds the packed / bf16 copies
+
+    calls = []
+    matmul = _GemmInference._matmul
+
+    def record(self, rows, weight, bias):
+        calls.append((self, rows.clone(), weight, bias))
+        return matmul(self, rows, weight, bias)
+
+    _GemmInference._matmul = record
+    try:
+        policy.reset()
+        policy.select_action(obs, noise=noise)
+    finally:
+        _GemmInference._matmul = matmul
+    step = calls[: len(calls) // policy.config.num_inference_steps]
+
+    seconds: dict[tuple, float] = defaultdict(float)
+    count: dict[tuple, int] = defaultdict(int)
+    with torch.no_grad():
+        for _ in range(args.repeats):
+            for module, rows, weight, bias in step:
+                key = (tuple(rows.shape), tuple(weight.shape))
+                start = time.perf_counter()
+                matmul(module, rows, weight, bias)
+                seconds[key] += (time.perf_counter() - start) / args.repeats
+        for _, rows, weight, _ in step:
+            count[(tuple(rows.shape), tuple(weight.shape))] += 1
+    element = torch.empty((), dtype=step[0][2].dtype).element_size()
+    print(f"{args.dtype}, {torch.get_num_threads()} threads; {len(step)} matrix products per denoising step")
+    total_s = total_bytes = 0.0
+    for key in sorted(seconds, key=seconds.get, reverse=True):
+        (m, k), (n, _) = key
+        nbytes = n * k * element * count[key]
+        total_s += seconds[key]
+        total_bytes += nbytes
+        print(f"  rows ({m:2d}, {k:5d}) x weight ({n:4d}, {k:5d}) x{count[key]}: {seconds[key] * 1e3:6.2f} ms, "
+              f"{nbytes / 1e6:5.0f} MB, {nbytes / seconds[key] / 1e9:5.1f} GB/s")
+    print(f"step: {total_s * 1e3:.1f} ms for {total_bytes / 1e9:.3f} GB of weights ({total_bytes / total_s / 1e9:.1f} GB/s); "
+          f"x{policy.config.num_inference_steps} steps = {total_s * policy.config.num_inference_steps:.3f} s per chunk")
+    print(f"read bandwidth {read_bandwidth_gbs():.1f} GB/s (torch reduction over 1 GB)")
+    print(f"(run at {time.strftime('%Y-%m-%d %H:%M')})")
+
+
+if __name__ == "__main__":
+    main()

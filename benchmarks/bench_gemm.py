@@ -2,7 +2,7 @@
 
 Records every matrix product of the U-Net's convolutions during one denoising step (batch 1), replays
 them (same rows, same weights, same packed copies) and prints the time and weight bandwidth of each
-shape next to this machine's read bandwidth. The sum, times 10 steps, is the part of a chunk that only
+shape next to this machine's read bandwidth, and how many PyTorch calls one chunk makes. The sum, times 10 steps, is the part of a chunk that only
 faster matrix products can shorten; the rest of ``bench_policy.py``'s chunk time is everything else.
 
     python benchmarks/bench_gemm.py [--dtype float32|bfloat16] [--repeats 7]
@@ -75,6 +75,13 @@ def main() -> None:
               f"{nbytes / 1e6:5.0f} MB, {nbytes / seconds[key] / 1e9:5.1f} GB/s")
     print(f"step: {total_s * 1e3:.1f} ms for {total_bytes / 1e9:.3f} GB of weights ({total_bytes / total_s / 1e9:.1f} GB/s); "
           f"x{policy.config.num_inference_steps} steps = {total_s * policy.config.num_inference_steps:.3f} s per chunk")
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as trace:
+        policy.reset()
+        policy.select_action(obs, noise=noise)
+    ops = {e.key: e.count for e in trace.key_averages() if e.key.startswith(("aten::", "mkl::"))}
+    gemms = sum(ops.get(k, 0) for k in ("mkl::_mkl_linear", "aten::addmm", "aten::mm"))
+    print(f"one chunk under torch.profiler: {sum(ops.values())} aten/mkl calls (views and allocations "
+          f"included), {gemms} of them matrix products")
     print(f"read bandwidth {read_bandwidth_gbs():.1f} GB/s (torch reduction over 1 GB)")
     print(f"(run at {time.strftime('%Y-%m-%d %H:%M')})")
 

@@ -114,21 +114,37 @@ class TriFieldEncoder(nn.Module):
         return self.fuse(torch.cat([enc(x) for enc, x in zip(self.encoders, inputs, strict=True)], dim=-1))
 
 
-# Whether this torch build has MKL's pre-packed GEMM (x86 wheels do; ARM and macOS builds do not).
-_MKL_PACKING = torch.backends.mkl.is_available() and hasattr(torch.ops.mkl, "_mkl_reorder_linear_weight")
+def _mkl_packed_linear(rows: Tensor, packed: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    return torch.ops.mkl._mkl_linear(rows.contiguous(), packed, weight, bias, rows.shape[0])
+
+
+def _onednn_packed_linear(rows: Tensor, packed: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    return torch.ops.mkldnn._linear_pointwise(rows.contiguous(), packed, bias, "none", [], "")
+
+
+# Pre-packed GEMMs of this torch build, by dtype: ``(pack(weight, rows), product(rows, packed, weight,
+# bias))``. x86 wheels have MKL's (float32) and oneDNN's (bfloat16, where the CPU has bf16 support);
+# ARM and macOS builds have neither and use the plain product.
+_PACKED_GEMMS = {}
+if torch.backends.mkl.is_available() and hasattr(torch.ops.mkl, "_mkl_reorder_linear_weight"):
+    _PACKED_GEMMS[torch.float32] = (torch.ops.mkl._mkl_reorder_linear_weight, _mkl_packed_linear)
+if (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_reorder_linear_weight")
+        and getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)()):
+    _PACKED_GEMMS[torch.bfloat16] = (torch.ops.mkldnn._reorder_linear_weight, _onednn_packed_linear)
 
 
 class _GemmInference:
-    """Matrix product of the convolutions below, with an MKL-packed weight for float32 CPU inference.
+    """Matrix product of the convolutions below, with a pre-packed weight for CPU inference.
 
     At batch 1 the U-Net's products are ``(4..16, K) x (K, N)`` with weights of up to 84 MB: PyTorch's
     ``addmm`` repacks the whole weight on every call and streams it at about 13 GB/s on this project's
-    CPU, while MKL's pre-packed GEMM (what ``torch.compile`` uses on CPU) reaches about 21 GB/s. The
-    packed copy is built on the first inference call, rebuilt whenever the weight changes (an optimiser
-    step, ``load_state_dict``, ``.to()``) or the row count does, and is never saved or deep-copied. It
-    costs memory (about 1.4x the weight), so ``pack_weights=False`` turns it off. Weights under
-    ``PACK_MIN_WEIGHTS`` (4 MB, the size of this CPU's L2) are left alone: the small presets run from
-    cache, where packing measured slower.
+    CPU, while MKL's pre-packed GEMM (what ``torch.compile`` uses on CPU) reaches about 19-21 GB/s; for
+    bfloat16 weights oneDNN's pre-packed product streams about 12 % faster than the plain one. The packed
+    copy is built on the first inference call, rebuilt whenever the weight changes (an optimiser step,
+    ``load_state_dict``, ``.to()``) or the row count does, and is never saved or deep-copied. It costs
+    memory (about the weight's size again), so ``pack_weights=False`` turns it off. Weights under
+    ``PACK_MIN_WEIGHTS`` elements (4 MB in float32, the size of this CPU's L2) are left alone: the small
+    presets run from cache, where packing measured slower.
     """
 
     PACK_MIN_WEIGHTS = 2**20
@@ -137,15 +153,16 @@ class _GemmInference:
 
     def _matmul(self, rows: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
         """``rows (M, K) @ weight (N, K)^T + bias``: ``(M, N)``."""
-        if not (self.pack_weights and rows.dtype == torch.float32 and not torch.is_grad_enabled()
-                and weight.numel() >= self.PACK_MIN_WEIGHTS and _MKL_PACKING):
+        gemm = _PACKED_GEMMS.get(rows.dtype)
+        if not (self.pack_weights and gemm is not None and not torch.is_grad_enabled()
+                and weight.numel() >= self.PACK_MIN_WEIGHTS):
             return nn.functional.linear(rows, weight, bias)
-        m = rows.shape[0]
-        key = (m, self.weight.data_ptr(), self.weight._version)
+        pack, product = gemm
+        key = (rows.shape[0], rows.dtype, self.weight.data_ptr(), self.weight._version)
         if self._packed is None or self._packed[0] != key:
             self._packed = None  # free the stale copy before packing a new one
-            self._packed = (key, torch.ops.mkl._mkl_reorder_linear_weight(weight.contiguous(), m))
-        return torch.ops.mkl._mkl_linear(rows.contiguous(), self._packed[1], weight, bias, m)
+            self._packed = (key, pack(weight.contiguous(), rows.shape[0]))
+        return product(rows, self._packed[1], weight, bias)
 
     def __getstate__(self):
         state = super().__getstate__()

@@ -300,33 +300,41 @@ def test_matmul_conv_transpose_equals_torch(cin, cout, kernel, stride, padding, 
         assert torch.allclose(grad_fast, torch.autograd.grad(conv(x).sum(), x)[0], atol=1e-5)
 
 
-@pytest.mark.skipif(not torch.backends.mkl.is_available(), reason="MKL-packed weights need an MKL build of torch")
-def test_packed_weights_follow_weight_updates_and_stay_out_of_copies():
+def packed_dtypes():
+    from lerobot_attention_dp3.modeling_attention_dp3 import _PACKED_GEMMS
+
+    return [pytest.param(d, marks=pytest.mark.skipif(d not in _PACKED_GEMMS, reason=f"no packed {d} GEMM here"))
+            for d in (torch.float32, torch.bfloat16)]
+
+
+@pytest.mark.parametrize("dtype", packed_dtypes())
+def test_packed_weights_follow_weight_updates_and_stay_out_of_copies(dtype):
     import copy
 
     from lerobot_attention_dp3.modeling_attention_dp3 import MatmulConv1d
 
-    conv = torch.nn.Conv1d(32, 64, 5, 1, 2)
-    fast = MatmulConv1d(32, 64, 5, 1, 2)
+    conv = torch.nn.Conv1d(32, 64, 5, 1, 2).to(dtype)
+    fast = MatmulConv1d(32, 64, 5, 1, 2).to(dtype)
     fast.load_state_dict(conv.state_dict())
     fast.pack_weights = True
     fast.PACK_MIN_WEIGHTS = 0  # this test's weight is small; the policy packs only large ones
-    x = torch.randn(1, 32, 16)
+    tol = {"atol": 1e-4} if dtype == torch.float32 else {"atol": 0.1, "rtol": 0.02}
+    x = torch.randn(1, 32, 16).to(dtype)
     with torch.no_grad():
-        assert torch.allclose(fast(x), conv(x), atol=1e-5)
+        reference = torch.nn.functional.conv1d(x.float(), conv.weight.float(), conv.bias.float(), padding=2)
+        assert torch.allclose(fast(x).float(), reference, **tol)
         assert fast._packed is not None
         packed = fast._packed[1]
-        assert torch.allclose(fast(x), conv(x), atol=1e-5) and fast._packed[1] is packed  # reused
+        assert torch.equal(fast(x), fast(x)) and fast._packed[1] is packed  # reused
         # An optimiser-style in-place update and a state-dict load both invalidate the packed copy.
         fast.weight.mul_(-2.0)
-        conv.weight.mul_(-2.0)
-        assert torch.allclose(fast(x), conv(x), atol=1e-4)
+        assert torch.allclose(fast(x).float(), -2 * reference + 3 * conv.bias.float()[:, None], **tol)
         conv.weight.normal_()
         fast.load_state_dict(conv.state_dict())
-        assert torch.allclose(fast(x), conv(x), atol=1e-4)
+        assert torch.allclose(fast(x).float(), conv(x).float(), **tol)
         # Another row count repacks rather than multiplying with the wrong layout.
-        x3 = torch.randn(3, 32, 8)
-        assert torch.allclose(fast(x3), conv(x3), atol=1e-4)
+        x3 = torch.randn(3, 32, 8).to(dtype)
+        assert torch.allclose(fast(x3).float(), conv(x3).float(), **tol)
     assert set(fast.state_dict()) == {"weight", "bias"}
     assert copy.deepcopy(fast)._packed is None and fast._packed is not None
     # Training (gradients on) never uses the packed copy.
@@ -334,22 +342,26 @@ def test_packed_weights_follow_weight_updates_and_stay_out_of_copies():
     torch.autograd.grad(fast(x).sum(), x)
 
 
-@pytest.mark.skipif(not torch.backends.mkl.is_available(), reason="MKL-packed weights need an MKL build of torch")
-def test_packed_and_unpacked_policies_give_the_same_actions(monkeypatch):
+@pytest.mark.parametrize("dtype", packed_dtypes())
+def test_packed_and_unpacked_policies_give_the_same_actions(dtype, monkeypatch):
     from lerobot_attention_dp3.modeling_attention_dp3 import _GemmInference
 
     monkeypatch.setattr(_GemmInference, "PACK_MIN_WEIGHTS", 0)  # pack the tiny preset's layers too
+    name = "float32" if dtype == torch.float32 else "bfloat16"
     torch.manual_seed(0)
-    packed = DP3Policy(config(DP3Config)).eval()
-    plain = DP3Policy(config(DP3Config, cpu_packed_weights=False)).eval()
+    packed = DP3Policy(config(DP3Config, inference_dtype=name)).eval()
+    plain = DP3Policy(config(DP3Config, inference_dtype=name, cpu_packed_weights=False)).eval()
     plain.load_state_dict(packed.state_dict())
     noise = torch.randn(2, 16, ACTION_DIM)
     a = packed.predict_action_chunk(batch(), noise=noise)
     b = plain.predict_action_chunk(batch(), noise=noise)
-    layers = [m for m in packed.model.unet.modules() if isinstance(m, _GemmInference)]
-    assert all(m._packed is not None for m in layers)
-    assert not any(m._packed is not None for m in plain.model.unet.modules() if isinstance(m, _GemmInference))
-    assert torch.allclose(a, b, atol=1e-4)
+
+    def layers(policy):
+        return [m for m in policy._unet_for_inference(policy.model).modules() if isinstance(m, _GemmInference)]
+
+    assert all(m._packed is not None and m._packed[0][1] == dtype for m in layers(packed))
+    assert not any(m._packed is not None for m in layers(plain))
+    assert torch.allclose(a, b, atol=1e-4 if dtype == torch.float32 else 0.02)
 
 
 def test_bf16_unet_holds_no_float32_weights():

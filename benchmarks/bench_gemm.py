@@ -78,9 +78,9 @@ def main() -> None:
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as trace:
         policy.reset()
         policy.select_action(obs, noise=noise)
-    ops = {e.key: e.count for e in trace.key_averages() if e.key.startswith(("aten::", "mkl::"))}
-    gemms = sum(ops.get(k, 0) for k in ("mkl::_mkl_linear", "aten::addmm", "aten::mm"))
-    print(f"one chunk under torch.profiler: {sum(ops.values())} aten/mkl calls (views and allocations "
+    ops = {e.key: e.count for e in trace.key_averages() if e.key.startswith(("aten::", "mkl::", "mkldnn::"))}
+    gemms = sum(ops.get(k, 0) for k in ("mkl::_mkl_linear", "mkldnn::_linear_pointwise", "aten::addmm", "aten::mm"))
+    print(f"one chunk under torch.profiler: {sum(ops.values())} PyTorch calls (views and allocations "
           f"included), {gemms} of them matrix products")
     print(f"read bandwidth {read_bandwidth_gbs():.1f} GB/s (torch reduction over 1 GB)")
     print(f"(run at {time.strftime('%Y-%m-%d %H:%M')})")

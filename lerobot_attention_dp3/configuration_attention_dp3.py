@@ -152,8 +152,8 @@ class AttentionDP3Config(PreTrainedConfig):
 
     # Inference precision: "float32" or "bfloat16" (halves the weight traffic that bounds CPU latency)
     inference_dtype: str = "float32"
-    # float32 CPU inference through MKL-packed copies of the U-Net's weights: faster chunks for more
-    # memory (see BENCHMARKS.md); false keeps a single copy of the weights.
+    # CPU inference through pre-packed copies of the U-Net's large weights (MKL for float32, oneDNN for
+    # bfloat16): faster chunks for more memory (see BENCHMARKS.md); false keeps a single copy.
     cpu_packed_weights: bool = True
 
     # Training (DP3)

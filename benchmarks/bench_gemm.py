@@ -2,8 +2,9 @@
 
 Records every matrix product of the U-Net's convolutions during one denoising step (batch 1), replays
 them (same rows, same weights, same packed copies) and prints the time and weight bandwidth of each
-shape next to this machine's read bandwidth, and how many PyTorch calls one chunk makes. The sum, times 10 steps, is the part of a chunk that only
-faster matrix products can shorten; the rest of ``bench_policy.py``'s chunk time is everything else.
+shape next to this machine's read bandwidth, and how many PyTorch calls one chunk makes. The sum,
+times 10 steps, is the part of a chunk that only faster matrix products can shorten; the rest of
+``bench_policy.py``'s chunk time is everything else.
 
     python benchmarks/bench_gemm.py [--dtype float32|bfloat16] [--repeats 7]
 """
@@ -20,11 +21,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from bench_policy import read_bandwidth_gbs  # noqa: E402
-from test_modeling import ACTION_DIM, batch, config  # noqa: E402
+from bench_policy import read_bandwidth_gbs
+from test_modeling import ACTION_DIM, batch, config
 
-from lerobot_attention_dp3 import DP3Config, DP3Policy  # noqa: E402
-from lerobot_attention_dp3.modeling_attention_dp3 import _GemmInference  # noqa: E402
+from lerobot_attention_dp3 import DP3Config, DP3Policy
+from lerobot_attention_dp3.modeling_attention_dp3 import _GemmInference
 
 
 def main() -> None:
@@ -71,10 +72,11 @@ def main() -> None:
         nbytes = n * k * element * count[key]
         total_s += seconds[key]
         total_bytes += nbytes
-        print(f"  rows ({m:2d}, {k:5d}) x weight ({n:4d}, {k:5d}) x{count[key]}: {seconds[key] * 1e3:6.2f} ms, "
-              f"{nbytes / 1e6:5.0f} MB, {nbytes / seconds[key] / 1e9:5.1f} GB/s")
-    print(f"step: {total_s * 1e3:.1f} ms for {total_bytes / 1e9:.3f} GB of weights ({total_bytes / total_s / 1e9:.1f} GB/s); "
-          f"x{policy.config.num_inference_steps} steps = {total_s * policy.config.num_inference_steps:.3f} s per chunk")
+        print(f"  rows ({m:2d}, {k:5d}) x weight ({n:4d}, {k:5d}) x{count[key]}: "
+              f"{seconds[key] * 1e3:6.2f} ms, {nbytes / 1e6:5.0f} MB, {nbytes / seconds[key] / 1e9:5.1f} GB/s")
+    steps = policy.config.num_inference_steps
+    print(f"step: {total_s * 1e3:.1f} ms for {total_bytes / 1e9:.3f} GB of weights "
+          f"({total_bytes / total_s / 1e9:.1f} GB/s); x{steps} steps = {total_s * steps:.3f} s per chunk")
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as trace:
         policy.reset()
         policy.select_action(obs, noise=noise)

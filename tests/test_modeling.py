@@ -319,10 +319,11 @@ def test_packed_weights_follow_weight_updates_and_stay_out_of_copies(dtype):
     fast.pack_weights = True
     fast.PACK_MIN_WEIGHTS = 0  # this test's weight is small; the policy packs only large ones
     tol = {"atol": 1e-4} if dtype == torch.float32 else {"atol": 0.1, "rtol": 0.02}
+    first_tol = {"atol": 1e-5} if dtype == torch.float32 else tol
     x = torch.randn(1, 32, 16).to(dtype)
     with torch.no_grad():
         reference = torch.nn.functional.conv1d(x.float(), conv.weight.float(), conv.bias.float(), padding=2)
-        assert torch.allclose(fast(x).float(), reference, **tol)
+        assert torch.allclose(fast(x).float(), reference, **first_tol)
         assert fast._packed is not None
         packed = fast._packed[1]
         assert torch.equal(fast(x), fast(x)) and fast._packed[1] is packed  # reused
@@ -394,20 +395,20 @@ def test_film_encoders_run_once_per_chunk_and_match_step_by_step_sampling(dtype,
     torch.manual_seed(0)
     policy = DP3Policy(config(DP3Config, inference_dtype=dtype)).eval()
     unet = policy._unet_for_inference(policy.model)
-    linears = [m for m in unet.modules() if isinstance(m, modeling.FiLMEncoder)]
+    encoders = [m for m in unet.modules() if isinstance(m, modeling.FiLMEncoder)]
     blocks = [m for m in unet.modules() if isinstance(m, modeling.DiffusionConditionalResidualBlock1d)]
-    assert linears and len(linears) == len(blocks)
+    assert encoders and len(encoders) == len(blocks)
     calls = []
-    for encoder in linears:
+    for encoder in encoders:
         encoder[1].register_forward_hook(lambda module, args, out: calls.append(args[0].shape[0]))
     noise = torch.randn(2, 16, ACTION_DIM)
     scheduled = policy.predict_action_chunk(batch(), noise=noise)
     # One product per encoder for the whole chunk, over the 10 DDIM steps x batch 2 rows.
-    assert calls == [10 * 2] * len(linears)
+    assert calls == [10 * 2] * len(encoders)
     calls.clear()
     monkeypatch.setattr(modeling, "film_schedule", lambda unet, conds: contextlib.nullcontext(SimpleNamespace()))
     stepwise = policy.predict_action_chunk(batch(), noise=noise)
-    assert calls == [2] * len(linears) * 10
+    assert calls == [2] * len(encoders) * 10
     assert torch.allclose(scheduled, stepwise, atol=1e-5 if dtype == "float32" else 1e-2)
 
 

@@ -104,7 +104,6 @@ def _cmd_intrinsics(args: argparse.Namespace) -> None:
         calib = CameraCalibration(args.camera, intr, intr, args.depth_unit_m, np.eye(4), np.eye(4))
         output = Path(args.output)
     calib.save(output)
-    K = intr.K
     print(f"Wrote {output}: {_fmt_intrinsics(intr)}")
     print(f"dist={np.round(intr.dist, 5).tolist()}")
     print(

@@ -155,6 +155,12 @@ class AttentionDP3Config(PreTrainedConfig):
     # CPU inference through pre-packed copies of the U-Net's large weights (MKL for float32, oneDNN for
     # bfloat16): faster chunks for more memory (see BENCHMARKS.md); false keeps a single copy.
     cpu_packed_weights: bool = True
+    # torch.compile the U-Net that samples actions (inductor with frozen weights: packed GEMMs, fused
+    # element-wise kernels); training stays eager. The first chunk compiles (35-60 s at DP3's U-Net on a
+    # 2-core CPU), again after a weight change or for a new batch size: meant for rollout, where
+    # `lerobot-rollout --use_torch_compile=true` sets it. Needs a C++ compiler; without one it warns and
+    # runs eagerly.
+    compile_model: bool = False
 
     # Training (DP3)
     optimizer_lr: float = 1e-4
@@ -228,6 +234,8 @@ class AttentionDP3Config(PreTrainedConfig):
             raise ValueError(f"prediction_type={self.prediction_type!r}: use 'sample' (DP3) or 'epsilon'.")
         if self.inference_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"inference_dtype={self.inference_dtype!r}: use 'float32' or 'bfloat16'.")
+        if not isinstance(self.compile_model, bool):
+            raise ValueError(f"compile_model={self.compile_model!r}: use true or false.")
         if self.num_inference_steps > self.num_train_timesteps:
             raise ValueError("num_inference_steps cannot exceed num_train_timesteps.")
         if self.uses_attention:

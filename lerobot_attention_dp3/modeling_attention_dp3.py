@@ -299,6 +299,63 @@ def _use_film_encoders(unet: nn.Module) -> None:
             block.cond_encoder = FiLMEncoder(*block.cond_encoder)
 
 
+def _inference_copy(unet: nn.Module, dtype: torch.dtype) -> nn.Module:
+    """An eval-mode copy of ``unet`` for sampling: its float tensors cast to ``dtype`` (bfloat16: a copy of
+    half the size), or shared with ``unet`` (float32: no second copy of the weights)."""
+    tensors = (*unet.parameters(), *unet.buffers())
+    if dtype == torch.float32:
+        memo = {id(t): t for t in tensors}
+    else:
+        # Deep-copy with every float tensor already cast, so no second float32 copy is ever made.
+        memo = {id(t): t.detach().to(dtype) if t.is_floating_point() else t.detach().clone() for t in tensors}
+        memo.update({id(p): nn.Parameter(memo[id(p)], requires_grad=False) for p in unet.parameters()})
+    copied = copy.deepcopy(unet, memo).eval()
+    if dtype != torch.float32:
+        # LeRobot's sinusoidal step embedding always returns float32: cast it for the layers below.
+        copied.diffusion_step_encoder.insert(1, _CastTo(dtype))
+    return copied
+
+
+def _compile_for_inference(unet: nn.Module, example: tuple[Tensor, Tensor, Tensor]) -> nn.Module | None:
+    """``unet``, an inference copy (see :func:`_inference_copy`), with its forward compiled by
+    ``torch.compile`` with frozen weights; compiled now on ``example``
+    ``(sample (B, horizon, A), timestep (B,), global_cond (B, D))``.
+
+    Inductor's ``freezing`` treats the weights as constants: it packs every matrix product's weight and
+    fuses the element-wise operations between them, which eager PyTorch runs one call at a time (about
+    17,000 per chunk at DP3's U-Net). The compiled graph computes the FiLM encoders itself and packs its
+    own weights, so the copy's FiLM schedule and eager packing are turned off. Freezing is switched on
+    around each call rather than through ``torch.compile(options=...)``, which in torch 2.11 compiles
+    without it (plain ``addmm``); a call with a new batch size recompiles frozen too. Returns None,
+    after a warning, where compiling fails (for example without a C++ compiler).
+    """
+    import torch._inductor.config as inductor_config
+
+    for module in unet.modules():
+        if isinstance(module, DiffusionConditionalResidualBlock1d):
+            module.cond_encoder = nn.Sequential(*module.cond_encoder)
+        elif isinstance(module, _GemmInference):
+            module.pack_weights = False
+    compiled = torch.compile(unet.forward, dynamic=False)
+
+    def frozen_forward(*args, **kwargs):
+        with inductor_config.patch(freezing=True):
+            return compiled(*args, **kwargs)
+
+    unet.forward = frozen_forward
+    logger.info("compile_model: compiling the U-Net (about a minute at DP3's U-Net on a 2-core CPU).")
+    sample, timestep, global_cond = example
+    try:
+        unet(sample, timestep, global_cond=global_cond)
+    except Exception as exc:  # noqa: BLE001 -- any compiler failure: run eagerly instead
+        logger.warning(
+            "compile_model: torch.compile failed (%s: %s); running the U-Net eagerly. Install a C++ "
+            "compiler (for example g++) or set --policy.compile_model=false.", type(exc).__name__, exc,
+        )
+        return None
+    return unet
+
+
 class AttentionDP3Model(nn.Module):
     """Observation encoders + conditional U-Net + DDIM: the whole denoising model.
 
@@ -330,7 +387,8 @@ class AttentionDP3Model(nn.Module):
                 config.field_feature_dim,
             )
             cond_per_step += config.field_feature_dim
-        self.unet = DiffusionConditionalUnet1d(config, global_cond_dim=cond_per_step * config.n_obs_steps)
+        self.global_cond_dim = cond_per_step * config.n_obs_steps
+        self.unet = DiffusionConditionalUnet1d(config, global_cond_dim=self.global_cond_dim)
         _use_matmul_convs(self.unet, config.cpu_packed_weights)
         _use_film_encoders(self.unet)
         self.noise_scheduler = DDIMScheduler(
@@ -371,8 +429,15 @@ class AttentionDP3Model(nn.Module):
             features.append(self.field_encoder(fields, xyz))
         return torch.cat(features, dim=-1).reshape(b, t, -1).flatten(1)
 
-    def conditional_sample(self, batch_size: int, global_cond: Tensor, noise: Tensor | None = None) -> Tensor:
-        """DDIM sampling of a normalised action trajectory ``(B, horizon, A)``."""
+    def conditional_sample(
+        self, batch_size: int, global_cond: Tensor, noise: Tensor | None = None, unet: nn.Module | None = None
+    ) -> Tensor:
+        """DDIM sampling of a normalised action trajectory ``(B, horizon, A)``, in ``unet``'s dtype.
+
+        ``unet`` defaults to ``self.unet``; the policy passes its bf16 or compiled inference copy.
+        """
+        unet = self.unet if unet is None else unet
+        global_cond = global_cond.to(next(unet.parameters()).dtype)
         shape = (batch_size, self.config.horizon, self.config.action_feature.shape[0])
         sample = (
             torch.randn(shape, device=global_cond.device, dtype=global_cond.dtype)
@@ -384,20 +449,23 @@ class AttentionDP3Model(nn.Module):
         timesteps = [torch.full((batch_size,), int(t), dtype=torch.long, device=sample.device)
                      for t in scheduler.timesteps]
         # Every step's conditioning, built as the U-Net's forward builds it: [step embedding, global_cond].
-        conds = torch.stack([torch.cat([self.unet.diffusion_step_encoder(t), global_cond], dim=-1) for t in timesteps])
-        with film_schedule(self.unet, conds) as film:
+        conds = torch.stack([torch.cat([unet.diffusion_step_encoder(t), global_cond], dim=-1) for t in timesteps])
+        with film_schedule(unet, conds) as film:
             for step, (t, timestep) in enumerate(zip(scheduler.timesteps, timesteps, strict=True)):
                 film.step = step
-                model_output = self.unet(sample, timestep, global_cond=global_cond)
+                model_output = unet(sample, timestep, global_cond=global_cond)
                 sample = scheduler.step(model_output, t, sample).prev_sample
         return sample
 
-    def generate_actions(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
-        """The executed part of a sampled chunk: ``(B, n_action_steps, A)``, from index ``n_obs_steps - 1``."""
+    def generate_actions(
+        self, batch: dict[str, Tensor], noise: Tensor | None = None, unet: nn.Module | None = None
+    ) -> Tensor:
+        """The executed part of a sampled chunk: ``(B, n_action_steps, A)`` float32, from index
+        ``n_obs_steps - 1``; sampled with ``unet`` (see :meth:`conditional_sample`)."""
         global_cond = self._prepare_global_conditioning(batch)
-        trajectory = self.conditional_sample(global_cond.shape[0], global_cond, noise=noise)
+        trajectory = self.conditional_sample(global_cond.shape[0], global_cond, noise=noise, unet=unet)
         start = self.config.n_obs_steps - 1
-        return trajectory[:, start : start + self.config.n_action_steps]
+        return trajectory[:, start : start + self.config.n_action_steps].float()
 
     def compute_loss(self, batch: dict[str, Tensor]) -> Tensor:
         """DP3's objective: MSE of the x0 (or epsilon) prediction over the whole horizon."""
@@ -452,9 +520,10 @@ class AttentionDP3Policy(PreTrainedPolicy):
         # inference never holds two copies of the weights.
         self.ema_model: AttentionDP3Model | None = None
         self._ema_schedule = EMAModel([], decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power)
-        # Derived inference weights (the bf16 U-Net, with the key of the weights it was made from), kept
-        # out of the module tree and the state dict.
+        # Derived inference weights (the bf16 or compiled U-Net copy, with the key of the weights it was
+        # made from), kept out of the module tree and the state dict.
         self._inference_cache: dict[str, tuple[tuple, nn.Module]] = {}
+        self._compile_failed = False
         self.reset()
 
     @property
@@ -472,29 +541,41 @@ class AttentionDP3Policy(PreTrainedPolicy):
     def _inference_model(self) -> AttentionDP3Model:
         return self.ema_model if self.ema_model is not None else self.model
 
-    def _unet_for_inference(self, model: AttentionDP3Model) -> nn.Module:
-        """``model.unet``, or for ``inference_dtype="bfloat16"`` its bfloat16 copy.
+    def _unet_for_inference(self, model: AttentionDP3Model, batch_size: int) -> nn.Module:
+        """The U-Net that samples a batch of ``batch_size``: ``model.unet``, or a copy made from its current
+        weights for ``inference_dtype="bfloat16"`` (cast) and ``compile_model`` (compiled).
 
         The copy is rebuilt whenever a U-Net weight changes (an optimiser or EMA step,
         ``load_state_dict``, ``.to()``): it is keyed on every tensor's storage and version counter.
         """
-        if self.config.inference_dtype != "bfloat16":
+        dtype = getattr(torch, self.config.inference_dtype)  # validated: float32 or bfloat16
+        compile_unet = self.config.compile_model and not self._compile_failed
+        if dtype == torch.float32 and not compile_unet:
             return model.unet
-        tensors = (*model.unet.parameters(), *model.unet.buffers())
-        key = tuple((t.data_ptr(), t._version) for t in tensors)
-        cached = self._inference_cache.get("bf16_unet")
+        key = tuple((t.data_ptr(), t._version) for t in (*model.unet.parameters(), *model.unet.buffers()))
+        cached = self._inference_cache.get("unet")
         if cached is None or cached[0] != key:
-            self._inference_cache.pop("bf16_unet", None)  # free the stale copy first
-            # Deep-copy with every float tensor already cast, so no second float32 copy is ever made.
-            memo = {id(t): t.detach().to(torch.bfloat16) if t.is_floating_point() else t.detach().clone()
-                    for t in tensors}
-            memo.update({id(p): nn.Parameter(memo[id(p)], requires_grad=False) for p in model.unet.parameters()})
-            unet = copy.deepcopy(model.unet, memo).eval()
-            # LeRobot's sinusoidal step embedding always returns float32: cast it for the bf16 layers.
-            unet.diffusion_step_encoder.insert(1, _CastTo(torch.bfloat16))
-            self._inference_cache["bf16_unet"] = (key, unet)
-        return self._inference_cache["bf16_unet"][1]
+            self._inference_cache.pop("unet", None)  # free the stale copy first
+            unet = _inference_copy(model.unet, dtype)
+            if compile_unet:
+                device, action_dim = next(model.unet.parameters()).device, self.config.action_feature.shape[0]
+                example = (
+                    torch.zeros(batch_size, self.config.horizon, action_dim, dtype=dtype, device=device),
+                    torch.zeros(batch_size, dtype=torch.long, device=device),
+                    torch.zeros(batch_size, model.global_cond_dim, dtype=dtype, device=device),
+                )
+                unet = _compile_for_inference(unet, example)
+                if unet is None:
+                    self._compile_failed = True
+                    return self._unet_for_inference(model, batch_size)
+            self._inference_cache["unet"] = (key, unet)
+        return self._inference_cache["unet"][1]
 
+    # `lerobot-rollout --use_torch_compile=true` sets `compile_model` and also wraps this method in
+    # torch.compile. The compile that pays is the frozen U-Net's (see `_compile_for_inference`); tracing
+    # this method would only add graph breaks (the finiteness checks, the weight-keyed copy) and a second,
+    # longer compile, so the wrapper runs it as it is.
+    @torch.compiler.disable
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """``(B, n_action_steps, A)`` normalised actions from stacked observations ``(B, n_obs_steps, ...)``.
@@ -508,10 +589,8 @@ class AttentionDP3Policy(PreTrainedPolicy):
             batch = {k: self._with_time_axis(k, batch[k]) for k in self._observation_keys}
         _check_finite(batch, self._observation_keys)
         model = self._inference_model()
-        if self.config.inference_dtype == "bfloat16":
-            actions = self._generate_bf16(model, batch, noise)
-        else:
-            actions = model.generate_actions(batch, noise=noise)
+        unet = self._unet_for_inference(model, batch[OBS_STATE].shape[0])
+        actions = model.generate_actions(batch, noise=noise, unet=unet)
         if not torch.isfinite(actions).all():
             raise FloatingPointError("The policy produced a non-finite action; refusing to return it.")
         return actions
@@ -521,17 +600,6 @@ class AttentionDP3Policy(PreTrainedPolicy):
         if value.ndim == frame_ndim + 1:
             return value.unsqueeze(1).expand(-1, self.config.n_obs_steps, *value.shape[1:])
         return value
-
-    def _generate_bf16(self, model: AttentionDP3Model, batch: dict[str, Tensor], noise: Tensor | None) -> Tensor:
-        global_cond = model._prepare_global_conditioning(batch)
-        unet = self._unet_for_inference(model)
-        full_unet, model.unet = model.unet, unet
-        try:
-            trajectory = model.conditional_sample(global_cond.shape[0], global_cond.to(torch.bfloat16), noise)
-        finally:
-            model.unet = full_unet
-        start = self.config.n_obs_steps - 1
-        return trajectory[:, start : start + self.config.n_action_steps].float()
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:

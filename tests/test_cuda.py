@@ -11,7 +11,7 @@ import torch
 from lerobot_attention_dp3 import AttentionDP3Config, AttentionDP3Policy, DP3Config, DP3Policy, geometry
 from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
 from lerobot_attention_dp3.modeling_attention_dp3 import FiLMEncoder
-from tests.test_modeling import ACTION_DIM, batch, config
+from tests.test_modeling import ACTION_DIM, batch, config, inference_unet
 from tests.test_processor import make_step, rollout_obs, run
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
@@ -81,13 +81,26 @@ def test_chunk_on_cuda_matches_cpu(cls, cfg_cls):
     assert torch.allclose(expected, got.cpu(), atol=1e-3)
 
 
+def test_compiled_chunk_on_cuda_matches_cpu():
+    torch.manual_seed(0)
+    cpu = DP3Policy(config(DP3Config)).eval()
+    gpu = DP3Policy(config(DP3Config, device="cuda", compile_model=True)).eval()
+    gpu.load_state_dict(cpu.state_dict())
+    gpu.to(CUDA)
+    noise = torch.randn(2, 16, ACTION_DIM)
+    expected = cpu.predict_action_chunk(batch(), noise=noise)
+    got = gpu.predict_action_chunk({k: v.to(CUDA) for k, v in batch().items()}, noise=noise.to(CUDA))
+    assert not gpu._compile_failed
+    assert torch.allclose(expected, got.cpu(), atol=1e-3)
+
+
 def test_bf16_chunk_on_cuda_is_close_to_fp32_and_uses_the_film_schedule():
     torch.manual_seed(0)
     fp32 = DP3Policy(config(DP3Config, device="cuda")).to(CUDA).eval()
     bf16 = DP3Policy(config(DP3Config, device="cuda", inference_dtype="bfloat16")).to(CUDA).eval()
     bf16.load_state_dict(fp32.state_dict())
     rows = []
-    for encoder in (m for m in bf16._unet_for_inference(bf16.model).modules() if isinstance(m, FiLMEncoder)):
+    for encoder in (m for m in inference_unet(bf16).modules() if isinstance(m, FiLMEncoder)):
         encoder[1].register_forward_hook(lambda module, args, out: rows.append(args[0].shape[0]))
     obs = {k: v.to(CUDA) for k, v in batch().items()}
     noise = torch.randn(2, 16, ACTION_DIM, device=CUDA)

@@ -6,7 +6,12 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_attention_dp3 import AttentionDP3Config, AttentionDP3Policy, DP3Config, DP3Policy
 from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
-from lerobot_attention_dp3.modeling_attention_dp3 import CheckpointMismatchError, PointNetEncoder
+from lerobot_attention_dp3.modeling_attention_dp3 import (
+    _PACKED_GEMMS,
+    CheckpointMismatchError,
+    FiLMEncoder,
+    PointNetEncoder,
+)
 from lerobot_attention_dp3.synthetic import make_calibration
 
 STATE_DIM = ACTION_DIM = 6
@@ -26,6 +31,11 @@ def config(cls=AttentionDP3Config, **kwargs):
     }
     cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))}
     return cfg
+
+
+def inference_unet(policy, b=2):
+    """The U-Net ``policy`` samples a batch of ``b`` with (its bf16 or compiled copy where configured)."""
+    return policy._unet_for_inference(policy.model, b)
 
 
 def batch(b=2, t=2, seed=0, horizon=16):
@@ -232,6 +242,7 @@ def test_bf16_inference_is_close_to_fp32():
         (dict(workspace_min=[0, 0]), "3 floats"),
         (dict(target_points=1.5), "target_points"),
         (dict(unet_preset="huge"), "unet_preset"),
+        (dict(compile_model="yes"), "compile_model"),
         (dict(camera="wrist"), "camera"),
     ],
 )
@@ -301,8 +312,6 @@ def test_matmul_conv_transpose_equals_torch(cin, cout, kernel, stride, padding, 
 
 
 def packed_dtypes():
-    from lerobot_attention_dp3.modeling_attention_dp3 import _PACKED_GEMMS
-
     return [pytest.param(d, marks=pytest.mark.skipif(d not in _PACKED_GEMMS, reason=f"no packed {d} GEMM here"))
             for d in (torch.float32, torch.bfloat16)]
 
@@ -358,7 +367,7 @@ def test_packed_and_unpacked_policies_give_the_same_actions(dtype, monkeypatch):
     b = plain.predict_action_chunk(batch(), noise=noise)
 
     def layers(policy):
-        return [m for m in policy._unet_for_inference(policy.model).modules() if isinstance(m, _GemmInference)]
+        return [m for m in inference_unet(policy).modules() if isinstance(m, _GemmInference)]
 
     assert all(m._packed is not None and m._packed[0][1] == dtype for m in layers(packed))
     assert not any(m._packed is not None for m in layers(plain))
@@ -367,7 +376,7 @@ def test_packed_and_unpacked_policies_give_the_same_actions(dtype, monkeypatch):
 
 def test_bf16_unet_holds_no_float32_weights():
     policy = AttentionDP3Policy(config(inference_dtype="bfloat16")).eval()
-    unet = policy._unet_for_inference(policy.model)
+    unet = inference_unet(policy)
     assert {p.dtype for p in unet.parameters()} == {torch.bfloat16}
     assert not any(p.requires_grad for p in unet.parameters())
     assert {p.dtype for p in policy.model.unet.parameters()} == {torch.float32}
@@ -394,7 +403,7 @@ def test_film_encoders_run_once_per_chunk_and_match_step_by_step_sampling(dtype,
 
     torch.manual_seed(0)
     policy = DP3Policy(config(DP3Config, inference_dtype=dtype)).eval()
-    unet = policy._unet_for_inference(policy.model)
+    unet = inference_unet(policy)
     encoders = [m for m in unet.modules() if isinstance(m, modeling.FiLMEncoder)]
     blocks = [m for m in unet.modules() if isinstance(m, modeling.DiffusionConditionalResidualBlock1d)]
     assert encoders and len(encoders) == len(blocks)
@@ -439,3 +448,101 @@ def test_bf16_copy_follows_load_state_dict():
     after = policy.predict_action_chunk(batch(), noise=noise)
     assert not torch.allclose(before, after)
     assert torch.equal(after, other.predict_action_chunk(batch(), noise=noise))
+
+
+def counting_compile(monkeypatch):
+    """Wrap ``torch.compile`` so a test can count the compiles; returns the list of compiled functions."""
+    compiled, real = [], torch.compile
+
+    def compile_and_count(fn, **kwargs):
+        compiled.append(fn)
+        return real(fn, **kwargs)
+
+    monkeypatch.setattr(torch, "compile", compile_and_count)
+    return compiled
+
+
+def test_compiled_fp32_inference_matches_eager(monkeypatch):
+    compiles = counting_compile(monkeypatch)
+    torch.manual_seed(0)
+    eager = AttentionDP3Policy(config()).eval()
+    compiled = AttentionDP3Policy(config(compile_model=True)).eval()
+    compiled.load_state_dict(eager.state_dict())
+    noise = torch.randn(2, 16, ACTION_DIM)
+    expected = eager.predict_action_chunk(batch(), noise=noise)
+    assert torch.allclose(compiled.predict_action_chunk(batch(), noise=noise), expected, atol=1e-4)
+    assert torch.allclose(compiled.predict_action_chunk(batch(), noise=noise), expected, atol=1e-4)
+    assert len(compiles) == 1  # compiled once, reused by the second chunk
+    # The compiled copy shares the float32 weights and computes its own FiLM rows and packed GEMMs.
+    unet = compiles[0].__self__
+    assert unet is inference_unet(compiled) and unet is not compiled.model.unet
+    assert all(p is q for p, q in zip(unet.parameters(), compiled.model.unet.parameters(), strict=True))
+    assert not any(isinstance(m, FiLMEncoder) for m in unet.modules())
+    # Frozen weights: inductor packed them itself (the tiny preset's weights are too small for eager
+    # packing), and the process-wide inductor setting is left as it was.
+    if torch.float32 in _PACKED_GEMMS:
+        with torch.profiler.profile() as trace:
+            compiled.predict_action_chunk(batch(), noise=noise)
+        assert "mkl::_mkl_linear" in {event.key for event in trace.key_averages()}
+    assert torch._inductor.config.freezing is False
+
+
+def test_compiled_bf16_inference_is_close_to_eager_and_follows_new_weights(monkeypatch):
+    compiles = counting_compile(monkeypatch)
+    torch.manual_seed(0)
+    eager = DP3Policy(config(DP3Config, inference_dtype="bfloat16")).eval()
+    other = DP3Policy(config(DP3Config, inference_dtype="bfloat16")).eval()
+    compiled = DP3Policy(config(DP3Config, inference_dtype="bfloat16", compile_model=True)).eval()
+    compiled.load_state_dict(eager.state_dict())
+    noise = torch.randn(2, 16, ACTION_DIM)
+    before = compiled.predict_action_chunk(batch(), noise=noise)
+    if torch.bfloat16 in _PACKED_GEMMS:  # frozen: inductor packed the bf16 weights itself
+        with torch.profiler.profile() as trace:
+            compiled.predict_action_chunk(batch(), noise=noise)
+        assert "mkldnn::_linear_pointwise" in {event.key for event in trace.key_averages()}
+    assert before.dtype == torch.float32
+    assert torch.allclose(before, eager.predict_action_chunk(batch(), noise=noise), atol=0.02)
+    # Frozen weights are constants of the compiled graph: new weights must give a new compile.
+    compiled.load_state_dict(other.state_dict())
+    after = compiled.predict_action_chunk(batch(), noise=noise)
+    assert len(compiles) == 2
+    assert not torch.allclose(before, after, atol=0.05)
+    assert torch.allclose(after, other.predict_action_chunk(batch(), noise=noise), atol=0.02)
+
+
+def test_compile_failure_warns_and_runs_eagerly(monkeypatch, caplog):
+    def broken_compile(fn, **kwargs):
+        def fail(*args, **kw):
+            raise RuntimeError("no C++ compiler found")
+
+        return fail
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    torch.manual_seed(0)
+    eager = DP3Policy(config(DP3Config)).eval()
+    policy = DP3Policy(config(DP3Config, compile_model=True)).eval()
+    policy.load_state_dict(eager.state_dict())
+    noise = torch.randn(2, 16, ACTION_DIM)
+    got = policy.predict_action_chunk(batch(), noise=noise)
+    assert "torch.compile failed (RuntimeError: no C++ compiler found)" in caplog.text
+    assert "compile_model=false" in caplog.text
+    assert torch.equal(got, eager.predict_action_chunk(batch(), noise=noise))
+    assert inference_unet(policy) is policy.model.unet  # no retry: the eager U-Net from now on
+
+
+def test_lerobot_rollout_compile_wrapper_leaves_the_policy_method_eager():
+    # `lerobot-rollout --use_torch_compile=true` wraps predict_action_chunk in torch.compile (LeRobot's
+    # rollout/context.py); the method opts out, so the only compile is compile_model's U-Net.
+    graphs = []
+
+    def recording_backend(graph_module, example_inputs):
+        graphs.append(graph_module)
+        return graph_module.forward
+
+    torch.manual_seed(0)
+    policy = DP3Policy(config(DP3Config)).eval()
+    noise = torch.randn(2, 16, ACTION_DIM)
+    expected = policy.predict_action_chunk(batch(), noise=noise)
+    policy.predict_action_chunk = torch.compile(policy.predict_action_chunk, backend=recording_backend)
+    assert torch.equal(policy.predict_action_chunk(batch(), noise=noise), expected)
+    assert graphs == []

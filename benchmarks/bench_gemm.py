@@ -4,9 +4,10 @@ Records every matrix product of the U-Net's convolutions during one denoising st
 them (same rows, same weights, same packed copies) and prints the time and weight bandwidth of each
 shape next to this machine's read bandwidth, and how many PyTorch calls one chunk makes. The sum,
 times 10 steps, is the part of a chunk that only faster matrix products can shorten; the rest of
-``bench_policy.py``'s chunk time is everything else.
+``bench_policy.py``'s chunk time is everything else. ``--compile`` profiles a ``compile_model``
+chunk instead (its products run inside the compiled graph, so there is nothing to replay).
 
-    python benchmarks/bench_gemm.py [--dtype float32|bfloat16] [--repeats 7]
+    python benchmarks/bench_gemm.py [--dtype float32|bfloat16] [--repeats 7] [--compile]
 """
 
 from __future__ import annotations
@@ -27,17 +28,50 @@ from test_modeling import ACTION_DIM, batch, config
 from lerobot_attention_dp3 import DP3Config, DP3Policy
 from lerobot_attention_dp3.modeling_attention_dp3 import _GemmInference
 
+GEMM_OPS = ("mkl::_mkl_linear", "mkldnn::_linear_pointwise", "aten::addmm", "aten::mm")
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--compile", action="store_true", help="profile a compile_model chunk, no replay")
     args = parser.parse_args()
-    policy = DP3Policy(config(DP3Config, unet_preset="dp3", inference_dtype=args.dtype, num_points=1024)).eval()
+    policy = DP3Policy(config(
+        DP3Config, unet_preset="dp3", inference_dtype=args.dtype, num_points=1024, compile_model=args.compile,
+    )).eval()
     obs = {k: v[:1, -1] for k, v in batch(b=1).items() if k != "action"}
     noise = torch.randn(1, 16, ACTION_DIM)
-    policy.select_action(obs, noise=noise)  # builds the packed / bf16 copies
+    start = time.perf_counter()
+    policy.select_action(obs, noise=noise)  # builds the packed / bf16 / compiled copies
+    first_s = time.perf_counter() - start
+    print(f"{args.dtype}{', compiled' if args.compile else ''}, {torch.get_num_threads()} threads; "
+          f"first chunk (builds the packed, bf16 or compiled copies) {first_s:.1f} s")
+    if not args.compile:
+        replay(policy, obs, noise, args.repeats)
+    chunks = []
+    for _ in range(args.repeats):
+        policy.reset()
+        start = time.perf_counter()
+        policy.select_action(obs, noise=noise)
+        chunks.append(time.perf_counter() - start)
+    print(f"chunk: fastest {min(chunks):.3f} s of {args.repeats}")
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as trace:
+        policy.reset()
+        policy.select_action(obs, noise=noise)
+    events = [e for e in trace.key_averages() if e.key.startswith(("aten::", "mkl::", "mkldnn::"))]
+    gemms = [e for e in events if e.key in GEMM_OPS]
+    profiled_ms = sum(e.self_cpu_time_total for e in trace.key_averages()) / 1e3
+    gemm_ms = sum(e.self_cpu_time_total for e in gemms) / 1e3
+    print(f"one chunk under torch.profiler: {sum(e.count for e in events)} PyTorch calls (views and allocations "
+          f"included), {sum(e.count for e in gemms)} of them matrix products; {gemm_ms:.0f} ms of the "
+          f"{profiled_ms:.0f} ms profiled are in the matrix products")
+    print(f"read bandwidth {read_bandwidth_gbs():.1f} GB/s (torch reduction over 1 GB)")
+    print(f"(run at {time.strftime('%Y-%m-%d %H:%M')})")
 
+
+def replay(policy: DP3Policy, obs: dict, noise: torch.Tensor, repeats: int) -> None:
+    """Record one denoising step's convolution products, replay them and print each shape's rate."""
     calls = []
     matmul = _GemmInference._matmul
 
@@ -56,16 +90,16 @@ def main() -> None:
     seconds: dict[tuple, float] = defaultdict(float)
     count: dict[tuple, int] = defaultdict(int)
     with torch.no_grad():
-        for _ in range(args.repeats):
+        for _ in range(repeats):
             for module, rows, weight, bias in step:
                 key = (tuple(rows.shape), tuple(weight.shape))
                 start = time.perf_counter()
                 matmul(module, rows, weight, bias)
-                seconds[key] += (time.perf_counter() - start) / args.repeats
+                seconds[key] += (time.perf_counter() - start) / repeats
         for _, rows, weight, _ in step:
             count[(tuple(rows.shape), tuple(weight.shape))] += 1
     element = torch.empty((), dtype=step[0][2].dtype).element_size()
-    print(f"{args.dtype}, {torch.get_num_threads()} threads; {len(step)} matrix products per denoising step")
+    print(f"{len(step)} matrix products per denoising step")
     total_s = total_bytes = 0.0
     for key in sorted(seconds, key=seconds.get, reverse=True):
         (m, k), (n, _) = key
@@ -77,15 +111,6 @@ def main() -> None:
     steps = policy.config.num_inference_steps
     print(f"step: {total_s * 1e3:.1f} ms for {total_bytes / 1e9:.3f} GB of weights "
           f"({total_bytes / total_s / 1e9:.1f} GB/s); x{steps} steps = {total_s * steps:.3f} s per chunk")
-    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as trace:
-        policy.reset()
-        policy.select_action(obs, noise=noise)
-    ops = {e.key: e.count for e in trace.key_averages() if e.key.startswith(("aten::", "mkl::", "mkldnn::"))}
-    gemms = sum(ops.get(k, 0) for k in ("mkl::_mkl_linear", "mkldnn::_linear_pointwise", "aten::addmm", "aten::mm"))
-    print(f"one chunk under torch.profiler: {sum(ops.values())} PyTorch calls (views and allocations "
-          f"included), {gemms} of them matrix products")
-    print(f"read bandwidth {read_bandwidth_gbs():.1f} GB/s (torch reduction over 1 GB)")
-    print(f"(run at {time.strftime('%Y-%m-%d %H:%M')})")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Policy latency and memory: dp3 vs attention_dp3 at the same U-Net, fp32 vs bf16, and the CPU floor.
 
 fp32 runs twice on CPU: with MKL-packed weights (``cpu_packed_weights``, the default) and with a single
-copy of the weights (``float32-single``).
+copy of the weights (``float32-single``). ``--compile`` adds both dtypes with ``compile_model``
+(``float32-compiled``, ``bfloat16-compiled``); their first call, which compiles, is printed apart.
 
 Each configuration runs in its own subprocess (clean peak-memory figures). For each it prints the median
 latency of a chunk-producing ``select_action`` call (batch 1, preprocessed observation, 10 DDIM steps),
@@ -10,7 +11,7 @@ resident memory. For the default U-Net it also measures this machine's memory
 read bandwidth and the floor it implies (fp32 weights streamed once per denoising step), and the action
 difference bf16 inference causes for the same noise.
 
-    python benchmarks/bench_policy.py [--presets dp3 small] [--device cuda] [--repeats 5]
+    python benchmarks/bench_policy.py [--presets dp3 small] [--device cuda] [--repeats 5] [--compile]
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ def peak_rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def measure(policy_type: str, preset: str, dtype: str, device: str, repeats: int) -> dict:
+def measure(policy_type: str, preset: str, variant: str, device: str, repeats: int) -> dict:
     sys.path.insert(0, "tests")
     from test_modeling import ACTION_DIM, batch, config
 
@@ -57,8 +58,8 @@ def measure(policy_type: str, preset: str, dtype: str, device: str, repeats: int
     cfg_cls, policy_cls = (DP3Config, DP3Policy) if policy_type == "dp3" else (AttentionDP3Config, AttentionDP3Policy)
     torch.manual_seed(0)
     policy = policy_cls(config(
-        cfg_cls, unet_preset=preset, inference_dtype="bfloat16" if dtype == "bfloat16" else "float32",
-        cpu_packed_weights=dtype != "float32-single", num_points=1024, device=device,
+        cfg_cls, unet_preset=preset, inference_dtype=variant.split("-")[0], num_points=1024, device=device,
+        cpu_packed_weights=variant != "float32-single", compile_model=variant.endswith("-compiled"),
     ))
     policy = policy.to(device).eval()
     obs = {k: v[:1, -1].to(device) for k, v in batch(b=1).items() if k != "action"}
@@ -74,12 +75,14 @@ def measure(policy_type: str, preset: str, dtype: str, device: str, repeats: int
             torch.cuda.synchronize()
         if i:
             times.append(time.perf_counter() - start)
+        else:
+            first = time.perf_counter() - start
     chunk = policy.predict_action_chunk(obs, noise=noise).cpu()
     peak = peak_rss_mb()
     if device == "cuda":
         peak = torch.cuda.max_memory_allocated() / 2**20
     return {
-        "policy": policy_type, "preset": preset, "dtype": dtype, "device": device,
+        "policy": policy_type, "preset": preset, "dtype": variant, "device": device, "first_s": first,
         "params_m": sum(p.numel() for p in policy.model.parameters()) / 1e6,
         "latency_s": statistics.median(times), "fastest_s": min(times), "peak_mb": peak, "chunk": chunk.tolist(), "action": action.tolist(),
     }
@@ -96,32 +99,38 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--rounds", type=int, default=3, help="interleaved runs per configuration (median)")
-    parser.add_argument("--child", nargs=4, metavar=("TYPE", "PRESET", "DTYPE", "DEVICE"))
+    parser.add_argument("--compile", action="store_true", help="also run both dtypes with compile_model")
+    parser.add_argument("--child", nargs=4, metavar=("TYPE", "PRESET", "VARIANT", "DEVICE"))
     args = parser.parse_args()
     if args.child:
         print(json.dumps(measure(*args.child, repeats=args.repeats)))
         return
     mem = "peak GPU MB" if args.device == "cuda" else "peak RSS MB"
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}")
+    variants = ["float32", "float32-single", "bfloat16"] if args.device == "cpu" else ["float32", "bfloat16"]
+    if args.compile:
+        variants += ["float32-compiled", "bfloat16-compiled"]
     for preset in args.presets:
         # Interleave the configurations over several rounds and keep the median: one run can be slowed
         # by the machine, and the dp3 / attention_dp3 gap is a few percent.
         rounds: dict[tuple[str, str], list[dict]] = {}
         for _ in range(args.rounds):
             for policy_type in ("dp3", "attention_dp3"):
-                for dtype in ("float32", "float32-single", "bfloat16") if args.device == "cpu" else ("float32", "bfloat16"):
-                    r = run_subprocess([policy_type, preset, dtype, args.device, "--repeats", str(args.repeats)])
-                    rounds.setdefault((policy_type, dtype), []).append(r)
+                for variant in variants:
+                    r = run_subprocess([policy_type, preset, variant, args.device, "--repeats", str(args.repeats)])
+                    rounds.setdefault((policy_type, variant), []).append(r)
         runs = {}
         for key, results in rounds.items():
             r = dict(results[0])
             r["latency_s"] = statistics.median(x["latency_s"] for x in results)
             r["peak_mb"] = statistics.median(x["peak_mb"] for x in results)
             r["fastest_s"] = min(x["fastest_s"] for x in results)
+            r["first_s"] = statistics.median(x["first_s"] for x in results)
             runs[key] = r
-            print(f"{preset:6s} {key[0]:14s} {key[1]:14s} {r['params_m']:8.2f} M params  chunk {r['latency_s']:.3f} s "
+            compiled = f"  first call (compiles) {r['first_s']:.1f} s" if key[1].endswith("-compiled") else ""
+            print(f"{preset:6s} {key[0]:14s} {key[1]:17s} {r['params_m']:8.2f} M params  chunk {r['latency_s']:.3f} s "
                   f"(runs {', '.join(f'{x['latency_s']:.3f}' for x in results)}; fastest {r['fastest_s']:.3f})  "
-                  f"{mem} {r['peak_mb']:.0f}")
+                  f"{mem} {r['peak_mb']:.0f}{compiled}")
         base, attn = runs["dp3", "float32"], runs["attention_dp3", "float32"]
         print(f"{preset}: attention branch {(attn['latency_s'] / base['latency_s'] - 1) * 100:+.1f} % latency "
               f"({(attn['fastest_s'] / base['fastest_s'] - 1) * 100:+.1f} % fastest chunk), "
@@ -132,6 +141,14 @@ def main() -> None:
             print(f"{preset}: {policy_type} bf16 {bf16['latency_s']:.3f} s vs fp32 {fp32['latency_s']:.3f} s "
                   f"({fp32['latency_s'] / bf16['latency_s']:.2f}x); normalised action difference max {diff.max():.4f}, "
                   f"mean {diff.mean():.4f}")
+        for policy_type in ("dp3", "attention_dp3") if args.compile else ():
+            fp32 = runs[policy_type, "float32"]
+            for variant in ("float32-compiled", "bfloat16-compiled"):
+                r = runs[policy_type, variant]
+                diff = np.abs(np.array(fp32["chunk"]) - np.array(r["chunk"]))
+                print(f"{preset}: {policy_type} {variant} {r['latency_s']:.3f} s vs eager fp32 {fp32['latency_s']:.3f} s "
+                      f"({fp32['latency_s'] / r['latency_s']:.2f}x; fastest {fp32['fastest_s'] / r['fastest_s']:.2f}x); "
+                      f"action difference max {diff.max():.4f}")
         if args.device == "cpu":
             for policy_type in ("dp3", "attention_dp3"):
                 packed, single = runs[policy_type, "float32"], runs[policy_type, "float32-single"]

@@ -19,7 +19,7 @@ run() {
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
 run test_cuda "$python" -m pytest -q tests/test_cuda.py
 run preprocess "$python" benchmarks/bench_preprocess.py --device cuda --repeats 30
-run policy "$python" benchmarks/bench_policy.py --device cuda --presets dp3 small --repeats 10 --rounds 3
+run policy "$python" benchmarks/bench_policy.py --device cuda --presets dp3 small --repeats 10 --rounds 3 --compile
 run train_small "$python" benchmarks/bench_train.py --device cuda --preset small --steps 30 --batch-size 16
 run train_dp3 "$python" benchmarks/bench_train.py --device cuda --preset dp3 --steps 30 --batch-size 64
 exit $status

@@ -1,5 +1,8 @@
 """The DP3 model and the attention branch: sizes, variants, action queue, EMA, checkpoints, bad input."""
 
+import os
+import shutil
+
 import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -450,6 +453,12 @@ def test_bf16_copy_follows_load_state_dict():
     assert torch.equal(after, other.predict_action_chunk(batch(), noise=noise))
 
 
+# What inductor compiles its CPU kernels with (its own search: $CXX, else g++).
+needs_cpp_compiler = pytest.mark.skipif(
+    shutil.which(os.environ.get("CXX", "g++")) is None, reason="torch.compile on CPU needs a C++ compiler"
+)
+
+
 def counting_compile(monkeypatch):
     """Wrap ``torch.compile`` so a test can count the compiles; returns the list of compiled functions."""
     compiled, real = [], torch.compile
@@ -462,6 +471,7 @@ def counting_compile(monkeypatch):
     return compiled
 
 
+@needs_cpp_compiler
 def test_compiled_fp32_inference_matches_eager(monkeypatch):
     compiles = counting_compile(monkeypatch)
     torch.manual_seed(0)
@@ -487,6 +497,7 @@ def test_compiled_fp32_inference_matches_eager(monkeypatch):
     assert torch._inductor.config.freezing is False
 
 
+@needs_cpp_compiler
 def test_compiled_bf16_inference_is_close_to_eager_and_follows_new_weights(monkeypatch):
     compiles = counting_compile(monkeypatch)
     torch.manual_seed(0)

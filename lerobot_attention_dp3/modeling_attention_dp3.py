@@ -343,7 +343,7 @@ def _compile_for_inference(unet: nn.Module, example: tuple[Tensor, Tensor, Tenso
             return compiled(*args, **kwargs)
 
     unet.forward = frozen_forward
-    logger.info("compile_model: compiling the U-Net (about a minute at DP3's U-Net on a 2-core CPU).")
+    logger.info("compile_model: compiling the U-Net (35-60 s at DP3's U-Net on a 2-core CPU).")
     sample, timestep, global_cond = example
     try:
         unet(sample, timestep, global_cond=global_cond)

@@ -236,10 +236,10 @@ def _use_matmul_convs(module: nn.Module, pack_weights: bool) -> None:
 
 
 class FiLMSchedule:
-    """The U-Net conditioning vectors ``(S, B, D)`` of one sampling run's ``S`` steps; ``step`` is the
-    step of the next U-Net call, set by the sampling loop."""
+    """The U-Net conditioning vectors ``(S, B, D)`` of one sampling run's ``S`` steps (None where no
+    encoder uses them); ``step`` is the step of the next U-Net call, set by the sampling loop."""
 
-    def __init__(self, conds: Tensor):
+    def __init__(self, conds: Tensor | None):
         self.conds = conds
         self.step = 0
         self._valid: bool | None = None
@@ -277,11 +277,15 @@ class FiLMEncoder(nn.Sequential):
 
 
 @contextmanager
-def film_schedule(unet: nn.Module, conds: Tensor):
-    """Within the block, ``unet``'s FiLM encoders answer step ``schedule.step`` of ``conds`` ``(S, B, D)``
-    from rows computed here, one product per encoder. Yields the :class:`FiLMSchedule`."""
-    schedule = FiLMSchedule(conds)
+def film_schedule(unet: nn.Module, global_cond: Tensor, timesteps: list[Tensor]):
+    """Within the block, ``unet``'s FiLM encoders answer step ``schedule.step`` of a sampling run over
+    ``timesteps`` (each ``(B,)``) from rows computed here, one product per encoder. Yields the
+    :class:`FiLMSchedule`. A U-Net without FiLM encoders (the compiled copy) gets nothing computed."""
     encoders = [m for m in unet.modules() if isinstance(m, FiLMEncoder)]
+    # Every step's conditioning ``(S, B, D)``, built as the U-Net's forward builds it.
+    conds = (torch.stack([torch.cat([unet.diffusion_step_encoder(t), global_cond], dim=-1) for t in timesteps])
+             if encoders else None)
+    schedule = FiLMSchedule(conds)
     for encoder in encoders:
         encoder._rows = nn.Sequential.forward(encoder, conds.flatten(0, 1)).unflatten(0, conds.shape[:2])
         encoder.schedule = schedule
@@ -448,9 +452,7 @@ class AttentionDP3Model(nn.Module):
         scheduler.set_timesteps(self.config.num_inference_steps)
         timesteps = [torch.full((batch_size,), int(t), dtype=torch.long, device=sample.device)
                      for t in scheduler.timesteps]
-        # Every step's conditioning, built as the U-Net's forward builds it: [step embedding, global_cond].
-        conds = torch.stack([torch.cat([unet.diffusion_step_encoder(t), global_cond], dim=-1) for t in timesteps])
-        with film_schedule(unet, conds) as film:
+        with film_schedule(unet, global_cond, timesteps) as film:
             for step, (t, timestep) in enumerate(zip(scheduler.timesteps, timesteps, strict=True)):
                 film.step = step
                 model_output = unet(sample, timestep, global_cond=global_cond)

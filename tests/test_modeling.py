@@ -418,7 +418,7 @@ def test_film_encoders_run_once_per_chunk_and_match_step_by_step_sampling(dtype,
     # One product per encoder for the whole chunk, over the 10 DDIM steps x batch 2 rows.
     assert calls == [10 * 2] * len(encoders)
     calls.clear()
-    monkeypatch.setattr(modeling, "film_schedule", lambda unet, conds: contextlib.nullcontext(SimpleNamespace()))
+    monkeypatch.setattr(modeling, "film_schedule", lambda unet, global_cond, timesteps: contextlib.nullcontext(SimpleNamespace()))
     stepwise = policy.predict_action_chunk(batch(), noise=noise)
     assert calls == [2] * len(encoders) * 10
     assert torch.allclose(scheduled, stepwise, atol=1e-5 if dtype == "float32" else 1e-2)
@@ -429,13 +429,13 @@ def test_film_schedule_falls_back_when_the_unet_builds_other_conditioning(caplog
 
     torch.manual_seed(0)
     model = DP3Policy(config(DP3Config)).eval().model
-    step_dim = model.unet.diffusion_step_encoder[-1].out_features
-    global_dim = model.unet.down_modules[0][0].cond_encoder[1].in_features - step_dim
-    known, global_cond = torch.randn(3, 1, step_dim + global_dim), torch.randn(1, global_dim)
+    global_dim = model.global_cond_dim
+    # Rows precomputed for another global conditioning than the one the U-Net is then called with.
+    precomputed_for, global_cond = torch.randn(1, global_dim), torch.randn(1, global_dim)
     x = torch.randn(1, 16, ACTION_DIM)
     with torch.no_grad():
         expected = model.unet(x, torch.tensor([7]), global_cond=global_cond)
-        with film_schedule(model.unet, known):
+        with film_schedule(model.unet, precomputed_for, [torch.tensor([7])] * 3):
             got = model.unet(x, torch.tensor([7]), global_cond=global_cond)
     assert torch.equal(expected, got)
     assert "computing it per step" in caplog.text

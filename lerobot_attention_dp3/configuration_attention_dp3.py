@@ -73,6 +73,16 @@ class AttentionDP3Config(PreTrainedConfig):
     Model (DP3): PointNet encoder (LayerNorm, 64-d), state MLP (64-d), FiLM conditional U-Net 1D,
     DDIM with x0 (``sample``) prediction. ``unet_preset`` picks ``down_dims`` by name.
 
+    Episode ends (training): a sample's action window runs ``horizon - n_obs_steps + 1`` steps past its
+    frame; past the episode's end LeRobot pads it with copies of the last action (``action_is_pad``).
+        drop_n_last_frames: frames at the end of every episode that ``lerobot-train``'s sampler never
+            draws. The default, ``horizon - n_action_steps - n_obs_steps + 1`` (7 with the defaults, as
+            DP3 and LeRobot's diffusion policy), pads a window at most ``n_action_steps - 1`` steps past
+            the end, so the ``n_action_steps`` actions a chunk executes are all recorded ones; 0 draws
+            every frame.
+        do_mask_loss_for_padding: leave the padded action steps out of the loss (LeRobot diffusion's
+            option of that name). Off by default: DP3 trains on them.
+
     Rollout safety (``rollout_safety``, for joint-position actions: action and state are the same joints):
     actions clamped to the training range widened by ``safety_limit_margin`` and to ``safety_max_delta``
     per tick; the arm holds on non-finite state or actions, lost or frozen depth (see ``safety.py``).
@@ -173,6 +183,10 @@ class AttentionDP3Config(PreTrainedConfig):
     use_ema: bool = True
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
+    # Episode ends: drop_n_last_frames is read by lerobot-train's EpisodeAwareSampler (None: the default
+    # horizon - n_action_steps - n_obs_steps + 1, set in __post_init__).
+    drop_n_last_frames: int | None = None
+    do_mask_loss_for_padding: bool = False
 
     def __post_init__(self):
         super().__post_init__()
@@ -181,6 +195,8 @@ class AttentionDP3Config(PreTrainedConfig):
                 raise ValueError(f"unet_preset={self.unet_preset!r}: choose one of {sorted(UNET_PRESETS)}.")
             self.down_dims = UNET_PRESETS[self.unet_preset]
         self.down_dims = tuple(self.down_dims)
+        if self.drop_n_last_frames is None:
+            self.drop_n_last_frames = self.horizon - self.n_action_steps - self.n_obs_steps + 1
         self._load_calibration()
         self._validate()
 
@@ -212,6 +228,12 @@ class AttentionDP3Config(PreTrainedConfig):
             raise ValueError(
                 f"n_action_steps={self.n_action_steps} must be <= horizon - n_obs_steps + 1 "
                 f"= {self.horizon - self.n_obs_steps + 1}."
+            )
+        if not isinstance(self.drop_n_last_frames, int) or self.drop_n_last_frames < 0:
+            raise ValueError(
+                f"drop_n_last_frames={self.drop_n_last_frames!r} must be an integer >= 0 (frames dropped at "
+                f"the end of every episode); the default is horizon - n_action_steps - n_obs_steps + 1 = "
+                f"{self.horizon - self.n_action_steps - self.n_obs_steps + 1}."
             )
         if self.horizon % (2 ** (len(self.down_dims) - 1)) != 0:
             raise ValueError(
@@ -278,7 +300,7 @@ class AttentionDP3Config(PreTrainedConfig):
         for key in needed:
             if key not in features:
                 hint = (
-                    "Annotate masks with `python -m lerobot_attention_dp3.annotate` or train --policy.type=dp3."
+                    "Annotate masks with `attention-dp3-annotate` or train --policy.type=dp3."
                     if key == self.mask_key
                     else "Record the camera with use_depth=true, or set --policy.camera."
                 )

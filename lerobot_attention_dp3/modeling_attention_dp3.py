@@ -19,6 +19,7 @@ import copy
 import logging
 from collections import deque
 from contextlib import contextmanager
+from pathlib import Path
 
 import torch
 from diffusers.schedulers.scheduling_ddim import DDIMScheduler
@@ -43,6 +44,9 @@ from .configuration_attention_dp3 import (
 )
 
 logger = logging.getLogger(__name__)
+
+# The live (trained) weights of a checkpoint kept with an EMA, next to model.safetensors (the EMA weights).
+LIVE_WEIGHTS_FILE = "live_model.safetensors"
 
 
 class CheckpointMismatchError(RuntimeError):
@@ -470,7 +474,11 @@ class AttentionDP3Model(nn.Module):
         return trajectory[:, start : start + self.config.n_action_steps].float()
 
     def compute_loss(self, batch: dict[str, Tensor]) -> Tensor:
-        """DP3's objective: MSE of the x0 (or epsilon) prediction over the whole horizon."""
+        """DP3's objective: MSE of the x0 (or epsilon) prediction over the whole horizon.
+
+        With ``do_mask_loss_for_padding`` the mean runs over the steps where ``batch["action_is_pad"]``
+        ``(B, horizon)`` is false only: the copies LeRobot pads past an episode's ends add nothing.
+        """
         global_cond = self._prepare_global_conditioning(batch)
         trajectory = batch[ACTION]
         noise = torch.randn_like(trajectory)
@@ -480,7 +488,17 @@ class AttentionDP3Model(nn.Module):
         noisy = self.noise_scheduler.add_noise(trajectory, noise, timesteps)
         prediction = self.unet(noisy, timesteps, global_cond=global_cond)
         target = trajectory if self.config.prediction_type == "sample" else noise
-        return nn.functional.mse_loss(prediction, target)
+        if not self.config.do_mask_loss_for_padding:
+            return nn.functional.mse_loss(prediction, target)
+        if "action_is_pad" not in batch:
+            raise KeyError(
+                "do_mask_loss_for_padding=true needs 'action_is_pad' (B, horizon) in the batch, which "
+                "LeRobotDataset adds for delta timestamps. Pass it, or set "
+                "--policy.do_mask_loss_for_padding=false."
+            )
+        valid = (~batch["action_is_pad"]).unsqueeze(-1).to(prediction.dtype)  # (B, horizon, 1)
+        squared = nn.functional.mse_loss(prediction, target, reduction="none") * valid
+        return squared.sum() / (valid.sum() * prediction.shape[-1]).clamp_min(1)
 
 
 class _CastTo(nn.Module):
@@ -517,15 +535,18 @@ class AttentionDP3Policy(PreTrainedPolicy):
         config.validate_features()
         self.model = AttentionDP3Model(config)
         # EMA of the weights (DP3: power 0.75, max 0.9999). The EMA copy is what inference uses and what
-        # a checkpoint holds; diffusers' EMAModel (given no parameters of its own) supplies the decay.
+        # model.safetensors holds; diffusers' EMAModel (given no parameters of its own) supplies the decay.
         # The first update has decay 0 (EMA = weights), so the copy is made then: a policy loaded for
-        # inference never holds two copies of the weights.
+        # inference holds one copy of the weights. A training checkpoint also holds the live weights
+        # (live_model.safetensors), which get_optim_params restores when training resumes.
         self.ema_model: AttentionDP3Model | None = None
         self._ema_schedule = EMAModel([], decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power)
         # Derived inference weights (the bf16 or compiled U-Net copy, with the key of the weights it was
         # made from), kept out of the module tree and the state dict.
         self._inference_cache: dict[str, tuple[tuple, nn.Module]] = {}
         self._compile_failed = False
+        # A training checkpoint's live weights, restored by get_optim_params (see _load_as_safetensor).
+        self._pending_live_weights: Path | None = None
         self.reset()
 
     @property
@@ -533,6 +554,16 @@ class AttentionDP3Policy(PreTrainedPolicy):
         return [OBS_STATE, OBS_POINT_CLOUD] + ([OBS_ATTENTION_FIELDS] if self.config.uses_attention else [])
 
     def get_optim_params(self) -> dict:
+        """The live weights the optimizer trains (``lerobot-train`` calls this once, before the first step).
+
+        A policy loaded from a training checkpoint holds only the EMA weights until here; this is where
+        the checkpoint's live weights (``live_model.safetensors``) replace them in ``policy.model`` and the
+        EMA weights move to ``policy.ema_model``, so a policy loaded for inference keeps one set.
+        """
+        pending, self._pending_live_weights = self._pending_live_weights, None
+        if pending is not None:
+            self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
+            self.model.load_state_dict(self._read_weights(self, str(pending)), strict=True)
         return self.model.parameters()
 
     def reset(self):
@@ -643,26 +674,56 @@ class AttentionDP3Policy(PreTrainedPolicy):
         getattr(self, "_inference_cache", {}).clear()
         return super()._apply(fn, *args, **kwargs)
 
-    def _save_pretrained(self, save_directory, state_dict: dict[str, Tensor] | None = None) -> None:
-        """Write the config and the EMA weights under the ``model.`` prefix (one set of weights)."""
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        """Write the config and the weights, both sets under the ``model.`` prefix.
+
+        ``model.safetensors`` holds the EMA weights (the live ones while no EMA exists): what rollout,
+        evaluation and the Hub load, in the format of every earlier checkpoint. While an EMA is kept,
+        ``live_model.safetensors`` holds the live weights the optimizer trains, so that
+        ``lerobot-train --resume`` continues from them rather than from the EMA.
+        """
         self.config._save_pretrained(save_directory)
         source = state_dict if state_dict is not None else self.state_dict()
-        prefix = "ema_model." if self.ema_model is not None else "model."
-        weights = {
-            "model." + k[len(prefix) :]: v.detach().contiguous().cpu()
-            for k, v in source.items()
-            if k.startswith(prefix)
-        }
-        save_file(weights, str(save_directory / SAFETENSORS_SINGLE_FILE), metadata={"format": "pt"})
+
+        def save(prefix: str, file_name: str) -> None:
+            weights = {
+                "model." + k[len(prefix) :]: v.detach().contiguous().cpu()
+                for k, v in source.items()
+                if k.startswith(prefix)
+            }
+            save_file(weights, str(save_directory / file_name), metadata={"format": "pt"})
+
+        if self.ema_model is None:
+            save("model.", SAFETENSORS_SINGLE_FILE)
+            # A stale live set from an earlier save into this folder would replace these weights on loading.
+            (save_directory / LIVE_WEIGHTS_FILE).unlink(missing_ok=True)
+        else:
+            save("ema_model.", SAFETENSORS_SINGLE_FILE)
+            save("model.", LIVE_WEIGHTS_FILE)
 
     @classmethod
     def _load_as_safetensor(cls, model: AttentionDP3Policy, model_file: str, map_location: str, strict: bool):
-        """Load ``model.*`` weights (the saved EMA weights); any missing, extra or reshaped key is an error."""
+        """Load a checkpoint's weights; any missing, extra or reshaped key is an error.
+
+        ``policy.model`` gets the weights of ``model_file`` (the EMA weights of a training checkpoint), which
+        inference uses. With ``live_model.safetensors`` next to it (a checkpoint written while training with
+        EMA) and ``use_ema``, the live weights are restored when training starts (:meth:`get_optim_params`):
+        a resumed run trains on from where it stopped, and rollout or evaluation hold one set of weights.
+        """
+        model.model.load_state_dict(cls._read_weights(model, model_file), strict=True)
+        live_file = Path(model_file).with_name(LIVE_WEIGHTS_FILE)
+        model._pending_live_weights = live_file if model.config.use_ema and live_file.is_file() else None
+        model.to(map_location)
+        return model
+
+    @staticmethod
+    def _read_weights(model: AttentionDP3Policy, weights_file: str) -> dict[str, Tensor]:
+        """The ``model.*`` tensors of ``weights_file``, without the prefix, checked against ``model.model``."""
         try:
-            weights = load_file(model_file, device="cpu")
+            weights = load_file(weights_file, device="cpu")
         except Exception as e:  # safetensors raises its own error types for truncated or corrupt files
             raise CheckpointMismatchError(
-                f"{model_file} cannot be read ({e}). The file is truncated or corrupt: download or copy the "
+                f"{weights_file} cannot be read ({e}). The file is truncated or corrupt: download or copy the "
                 "checkpoint again."
             ) from e
         expected = {"model." + k: v for k, v in model.model.state_dict().items()}
@@ -683,14 +744,11 @@ class AttentionDP3Policy(PreTrainedPolicy):
             elif any(k.startswith("model.field_encoder.") for k in unexpected):
                 hint = "The checkpoint has an attention branch: load it as attention_dp3."
             raise CheckpointMismatchError(
-                f"{model_file} does not match a {model.name} policy built from its config: "
+                f"{weights_file} does not match a {model.name} policy built from its config: "
                 f"{len(missing)} missing (e.g. {missing[:3]}), {len(unexpected)} unexpected (e.g. {unexpected[:3]}), "
                 f"{len(wrong)} with wrong shapes or dtypes (e.g. {wrong[:3]}). {hint}"
             )
-        model.model.load_state_dict({k[len("model.") :]: v for k, v in weights.items()}, strict=True)
-        model.to(map_location)
-        return model
-
+        return {k[len("model.") :]: v for k, v in weights.items()}
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         """LeRobot's model card plus what a user must provide to run this checkpoint."""

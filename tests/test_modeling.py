@@ -155,17 +155,26 @@ def test_same_noise_same_actions():
     assert torch.equal(policy.predict_action_chunk(batch(), noise=noise), policy.predict_action_chunk(batch(), noise=noise))
 
 
-def test_ema_follows_dp3_schedule_and_is_what_gets_saved(tmp_path):
-    policy = AttentionDP3Policy(config())
-    assert policy.ema_model is None  # made at the first update, where the decay is 0
-    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
-    before = [p.clone() for p in policy.model.parameters()]
-    for _ in range(3):
-        loss, _ = policy.forward(batch())
+def train_steps(policy, optimizer, steps, seed=0):
+    """``steps`` optimizer steps + EMA updates on fixed batches, as ``lerobot-train`` runs them."""
+    policy.train()
+    for step in range(steps):
+        torch.manual_seed(seed + step)  # the noise and timesteps of compute_loss
+        loss, _ = policy.forward(batch(seed=seed + step))
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         policy.update()
+
+
+def test_ema_follows_dp3_schedule_and_is_what_gets_saved(tmp_path):
+    from safetensors.torch import load_file
+
+    policy = AttentionDP3Policy(config())
+    assert policy.ema_model is None  # made at the first update, where the decay is 0
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
+    before = [p.clone() for p in policy.model.parameters()]
+    train_steps(policy, optimizer, 3)
     # diffusers' warm-up decay: 1 - (1 + step)^-0.75 with step = updates - 1: 0 for the first update
     assert policy._ema_schedule.get_decay(1) == 0.0
     assert policy._ema_schedule.get_decay(3) == pytest.approx(1 - 3 ** -0.75)
@@ -174,14 +183,92 @@ def test_ema_follows_dp3_schedule_and_is_what_gets_saved(tmp_path):
     assert not all(torch.equal(a, b) for a, b in zip(live, ema))
     assert not all(torch.equal(a, b) for a, b in zip(before, ema))
     policy.save_pretrained(tmp_path)
+    # model.safetensors (what rollout, evaluation and the Hub load) holds the EMA weights under model.*
+    saved = load_file(tmp_path / "model.safetensors")
+    assert set(saved) == {"model." + k for k in policy.ema_model.state_dict()}
+    assert all(torch.equal(saved["model." + k], v) for k, v in policy.ema_model.state_dict().items())
+    assert int(saved["model.ema_updates"]) == 3  # a resumed run continues the EMA schedule
     loaded = AttentionDP3Policy.from_pretrained(tmp_path)
-    for a, b in zip(loaded.model.parameters(), ema, strict=True):
-        assert torch.equal(a, b)
-    assert int(loaded.model.ema_updates) == 3  # a resumed run continues the EMA schedule
+    assert loaded.ema_model is None  # one set of weights for inference; training restores the live set
     noise = torch.randn(2, 16, ACTION_DIM)
-    assert torch.allclose(
-        loaded.predict_action_chunk(batch(), noise=noise), policy.eval().predict_action_chunk(batch(), noise=noise)
-    )
+    expected = policy.eval().predict_action_chunk(batch(), noise=noise)
+    assert torch.allclose(loaded.predict_action_chunk(batch(), noise=noise), expected)
+    # Without the live weights (a Hub download, a checkpoint of an earlier version) the EMA weights
+    # become policy.model, as before.
+    (tmp_path / "live_model.safetensors").unlink()
+    hub = AttentionDP3Policy.from_pretrained(tmp_path)
+    assert hub.ema_model is None
+    assert all(torch.equal(a, b) for a, b in zip(hub.model.parameters(), ema, strict=True))
+    assert int(hub.model.ema_updates) == 3
+    assert torch.allclose(hub.predict_action_chunk(batch(), noise=noise), expected)
+
+
+def test_resume_restores_live_weights_ema_and_optimizer(tmp_path):
+    """Save mid-training as lerobot-train does, load as `--resume` does, and train on: the resumed run
+    must start from the live weights (not the EMA) and continue exactly as the uninterrupted run."""
+    from lerobot.common.train_utils import load_training_state, save_training_state
+
+    torch.manual_seed(0)
+    cfg = config()
+    policy = AttentionDP3Policy(cfg)
+    optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
+    for group in optimizer.param_groups:
+        group["lr"] = 1e-2  # large steps, so that the live and the EMA weights differ clearly
+    train_steps(policy, optimizer, 3)
+    live = {k: v.clone() for k, v in policy.model.state_dict().items()}
+    ema = {k: v.clone() for k, v in policy.ema_model.state_dict().items()}
+    gap = max(float((live[k] - ema[k]).abs().max()) for k in live if live[k].is_floating_point())
+    assert gap > 1e-3, gap
+    checkpoint = tmp_path / "000003"
+    policy.save_pretrained(checkpoint / "pretrained_model")
+    save_training_state(checkpoint, 3, optimizer)
+
+    resumed = AttentionDP3Policy.from_pretrained(checkpoint / "pretrained_model", config=cfg)
+    resumed_optimizer = cfg.get_optimizer_preset().build(resumed.get_optim_params())
+    step, resumed_optimizer, _ = load_training_state(checkpoint, resumed_optimizer, None)
+    assert step == 3
+    resumed_live, resumed_ema = resumed.model.state_dict(), resumed.ema_model.state_dict()
+    assert all(torch.equal(resumed_live[k], v) for k, v in live.items()), "resumed from other than the live weights"
+    assert all(torch.equal(resumed_ema[k], v) for k, v in ema.items()), "the EMA weights were not restored"
+    assert not any(p.requires_grad for p in resumed.ema_model.parameters())
+    assert resumed_optimizer.param_groups[0]["lr"] == 1e-2
+    saved_state, resumed_state = optimizer.state_dict()["state"], resumed_optimizer.state_dict()["state"]
+    assert set(resumed_state) == set(saved_state) and len(saved_state) == len(list(policy.model.parameters()))
+    assert all(torch.equal(resumed_state[i][k], v) for i, s in saved_state.items() for k, v in s.items())
+
+    train_steps(policy, optimizer, 2, seed=10)
+    train_steps(resumed, resumed_optimizer, 2, seed=10)
+    for name, a, b in (("live", policy.model, resumed.model), ("EMA", policy.ema_model, resumed.ema_model)):
+        for key, value in a.state_dict().items():
+            torch.testing.assert_close(b.state_dict()[key], value, rtol=0, atol=1e-6, msg=f"{name} {key}")
+
+
+def test_checkpoint_without_ema_has_one_set_of_weights(tmp_path):
+    policy = AttentionDP3Policy(config(use_ema=False))
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
+    train_steps(policy, optimizer, 2)
+    assert policy.ema_model is None
+    (tmp_path / "live_model.safetensors").write_bytes(b"stale")  # from an earlier save into this folder
+    policy.save_pretrained(tmp_path)
+    assert not (tmp_path / "live_model.safetensors").exists()
+    loaded = AttentionDP3Policy.from_pretrained(tmp_path)
+    assert loaded.ema_model is None
+    for a, b in zip(loaded.model.parameters(), policy.model.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_mismatching_live_weights_fail_loudly(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    policy = AttentionDP3Policy(config())
+    train_steps(policy, torch.optim.AdamW(policy.get_optim_params(), lr=1e-2), 1)
+    policy.save_pretrained(tmp_path)
+    live = load_file(tmp_path / "live_model.safetensors")
+    del live["model.point_encoder.mlp.0.weight"]
+    save_file(live, tmp_path / "live_model.safetensors")
+    loaded = AttentionDP3Policy.from_pretrained(tmp_path)  # inference needs only model.safetensors
+    with pytest.raises(CheckpointMismatchError, match=r"live_model\.safetensors does not match.*1 missing"):
+        loaded.get_optim_params()
 
 
 def test_checkpoint_mismatches_fail_loudly(tmp_path):
@@ -197,6 +284,87 @@ def test_checkpoint_mismatches_fail_loudly(tmp_path):
         AttentionDP3Policy._load_as_safetensor(
             AttentionDP3Policy(config()), str(tmp_path / "t_only" / "model.safetensors"), "cpu", False
         )
+
+
+class FixedPrediction(torch.nn.Module):
+    """A U-Net stand-in whose prediction ``(B, horizon, A)`` does not depend on its input."""
+
+    def __init__(self, prediction):
+        super().__init__()
+        self.prediction = prediction
+
+    def forward(self, sample, timestep, global_cond):
+        return self.prediction
+
+
+def test_masked_loss_ignores_padded_actions():
+    prediction = torch.rand(2, 16, ACTION_DIM, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    padded = torch.zeros(2, 16, dtype=torch.bool)
+    padded[0, 9:] = True  # past the episode's end: 7 copies of the last action
+    padded[1, 0] = True  # before the episode's start
+    data = batch()
+    data["action_is_pad"] = padded
+    other = {k: v.clone() for k, v in data.items()}
+    other["action"][padded] = 5.0  # anything: padded steps must not count
+    losses = {}
+    for mask in (True, False):
+        policy = AttentionDP3Policy(config(do_mask_loss_for_padding=mask))
+        policy.model.unet = FixedPrediction(prediction)
+        losses[mask] = (policy.forward(data)[0], policy.forward(other)[0])
+    assert torch.equal(*losses[True])
+    assert not torch.allclose(*losses[False])
+    valid = ~padded
+    expected = ((prediction - data["action"]) ** 2)[valid].mean()
+    torch.testing.assert_close(losses[True][0], expected)
+
+
+def test_masked_loss_without_padding_is_the_plain_loss():
+    torch.manual_seed(0)
+    masked = AttentionDP3Policy(config(do_mask_loss_for_padding=True))
+    plain = AttentionDP3Policy(config())
+    plain.load_state_dict(masked.state_dict())
+    data = batch()
+    data["action_is_pad"] = torch.zeros(2, 16, dtype=torch.bool)
+    torch.manual_seed(3)
+    a = masked.forward(data)[0]
+    torch.manual_seed(3)
+    b = plain.forward(data)[0]
+    torch.testing.assert_close(a, b)
+    del data["action_is_pad"]
+    with pytest.raises(KeyError, match="action_is_pad.*do_mask_loss_for_padding=false"):
+        masked.forward(data)
+
+
+def test_drop_n_last_frames_defaults_to_dp3s_padding(tmp_path):
+    assert config().drop_n_last_frames == 16 - 8 - 2 + 1 == 7
+    assert config(horizon=32).drop_n_last_frames == 32 - 8 - 2 + 1
+    assert config(drop_n_last_frames=0).drop_n_last_frames == 0
+    AttentionDP3Policy(config(drop_n_last_frames=3)).save_pretrained(tmp_path)
+    assert AttentionDP3Policy.from_pretrained(tmp_path).config.drop_n_last_frames == 3
+
+
+def test_sampler_never_draws_the_last_frames(synthetic_dataset):
+    """LeRobot's EpisodeAwareSampler, built as lerobot-train builds it: the last drop_n_last_frames
+    frames of each episode are never drawn, and every action a chunk executes is a recorded one."""
+    from lerobot.datasets import EpisodeAwareSampler, LeRobotDataset
+
+    cfg = config()
+    meta = LeRobotDataset("local/synthetic_rgbd", root=synthetic_dataset).meta
+    delta = {"action": [i / meta.fps for i in cfg.action_delta_indices]}
+    dataset = LeRobotDataset("local/synthetic_rgbd", root=synthetic_dataset, delta_timestamps=delta)
+    starts, ends = meta.episodes["dataset_from_index"], meta.episodes["dataset_to_index"]
+    sampler = EpisodeAwareSampler(
+        starts, ends, drop_n_last_frames=getattr(cfg, "drop_n_last_frames", 0), shuffle=True, seed=0
+    )
+    expected = [i for start, end in zip(starts, ends, strict=True) for i in range(start, end - 7)]
+    assert sorted(sampler) == expected
+    executed = slice(cfg.n_obs_steps - 1, cfg.n_obs_steps - 1 + cfg.n_action_steps)
+    for i in expected:
+        is_pad = dataset[i]["action_is_pad"]
+        assert not is_pad[executed].any(), i
+        assert int(is_pad[cfg.n_obs_steps :].sum()) <= cfg.n_action_steps - 1, i
+    # Without dropping, the last frame's chunk would execute padded copies of the final action.
+    assert dataset[ends[0] - 1]["action_is_pad"][executed].any()
 
 
 def test_saved_config_keeps_calibration_content_not_path(tmp_path):
@@ -247,6 +415,7 @@ def test_bf16_inference_is_close_to_fp32():
         (dict(unet_preset="huge"), "unet_preset"),
         (dict(compile_model="yes"), "compile_model"),
         (dict(camera="wrist"), "camera"),
+        (dict(drop_n_last_frames=-1), "drop_n_last_frames"),
     ],
 )
 def test_config_validates_itself(kwargs, message):

@@ -43,6 +43,10 @@ DEPTH_KEY = f"{CAMERA}_depth"
 MASK_KEY = f"{CAMERA}_mask"
 TIMEOUT_S = 600
 TRAINING_STEP = "training_step.json"
+# Before `--resume`, this tensor of the checkpoint's live weights is shifted by LIVE_OFFSET, so that a
+# run resumed from the live weights and one resumed from the EMA weights end far apart.
+OFFSET_KEY = "model.point_encoder.mlp.0.bias"
+LIVE_OFFSET = 0.5
 
 # The rollout computation, run both in a fresh interpreter (as a script) and in the test process
 # (exec'd), so the two sides do exactly the same thing.
@@ -205,8 +209,8 @@ def check_checkpoint(pretrained: Path, policy_type: str, calibration: dict) -> d
 
     from lerobot_attention_dp3.modeling_attention_dp3 import AttentionDP3Model
 
-    for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json",
-                 "train_config.json"):
+    for name in ("config.json", "model.safetensors", "live_model.safetensors", "policy_preprocessor.json",
+                 "policy_postprocessor.json", "train_config.json"):
         assert (pretrained / name).is_file(), f"{pretrained} has no {name}: {sorted(os.listdir(pretrained))}"
 
     config = json.loads((pretrained / "config.json").read_text())
@@ -218,14 +222,18 @@ def check_checkpoint(pretrained: Path, policy_type: str, calibration: dict) -> d
     assert config["down_dims"] == [16, 32, 64]
     assert config["fields"] == (["T", "I", "B"] if policy_type == "attention_dp3" else [])
 
-    # One set of weights, under `model.`, exactly the modules a policy built from this config has.
+    # The EMA weights in model.safetensors (what rollout and the Hub load) and the live weights in
+    # live_model.safetensors (what --resume trains on), each under `model.`, exactly the modules a
+    # policy built from this config has.
     weights = load_file(pretrained / "model.safetensors")
+    live = load_file(pretrained / "live_model.safetensors")
     assert [k for k in weights if not k.startswith("model.")] == []
     loaded_config = PreTrainedConfig.from_pretrained(pretrained)
     assert loaded_config.type == policy_type and loaded_config.calibration_file is None
     expected = {"model." + k: v.shape for k, v in AttentionDP3Model(loaded_config).state_dict().items()}
     assert {k: v.shape for k, v in weights.items()} == expected
-    assert all(torch.isfinite(v).all() for v in weights.values() if v.is_floating_point())
+    assert {k: v.shape for k, v in live.items()} == expected
+    assert all(torch.isfinite(v).all() for w in (weights, live) for v in w.values() if v.is_floating_point())
     field_keys = [k for k in weights if k.startswith("model.field_encoder.")]
     if policy_type == "dp3":
         assert field_keys == []
@@ -322,12 +330,17 @@ def followups(trained, synthetic_dataset, calibration_file, workdir) -> dict[str
 
     Both run after the calibration file used in training is deleted: they must work from what the
     checkpoint stores. ``--seed`` differs from the first run's so that a policy that was re-initialised
-    instead of loaded would have visibly different weights.
+    instead of loaded would have visibly different weights. The copy's live weights get OFFSET_KEY
+    shifted by LIVE_OFFSET (see test_resume_continues_from_the_live_weights).
     """
     calibration_file.unlink(missing_ok=True)
     source = trained["attention_dp3"].output_dir
     resumed = workdir / "resumed"
     shutil.copytree(source, resumed, symlinks=True)
+    live_file = step_dir(resumed, STEPS) / "pretrained_model" / "live_model.safetensors"
+    live = load_file(live_file)
+    live[OFFSET_KEY] += LIVE_OFFSET
+    save_file(live, live_file)
     train = _console("lerobot-train", "lerobot.scripts.lerobot_train")
     clis = {
         "resume": Cli(
@@ -434,6 +447,9 @@ def test_train_config_records_the_plugin_policy(trained):
         assert train_config["policy"]["type"] == policy_type
         assert train_config["steps"] == STEPS and train_config["resume"] is False
         assert train_config["policy"]["calibration"] is not None
+        # Read by lerobot-train's EpisodeAwareSampler: horizon - n_action_steps - n_obs_steps + 1.
+        assert train_config["policy"]["drop_n_last_frames"] == 7
+        assert train_config["policy"]["do_mask_loss_for_padding"] is False
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -517,9 +533,30 @@ def test_resume_continues_to_more_steps(trained, followups, calibration_referenc
 
     after = check_checkpoint(run.checkpoint(RESUME_STEPS), "attention_dp3", calibration_reference)
     before = load_file(trained["attention_dp3"].checkpoint(STEPS) / "model.safetensors")
-    delta = max(float((after[k] - before[k]).abs().max()) for k in before if before[k].is_floating_point())
+    # (OFFSET_KEY: see test_resume_continues_from_the_live_weights.)
+    keys = [k for k in before if before[k].is_floating_point() and k != OFFSET_KEY]
+    delta = max(float((after[k] - before[k]).abs().max()) for k in keys)
     # Loaded from the checkpoint (a re-initialisation with seed 123 would be far off) and trained on.
     assert 0 < delta < 1e-3, delta
+
+
+def test_resume_continues_from_the_live_weights(trained, followups):
+    """The resumed run trains the checkpoint's live weights (shifted by LIVE_OFFSET in OFFSET_KEY, which
+    a run restarted from the EMA weights would not have) and moves its EMA on from the saved EMA."""
+    saved = trained["attention_dp3"].checkpoint(STEPS)
+    ema_before = load_file(saved / "model.safetensors")
+    live_before = load_file(saved / "live_model.safetensors")
+    resumed = followups["resume"].checkpoint(RESUME_STEPS)
+    ema_after = load_file(resumed / "model.safetensors")
+    live_after = load_file(resumed / "live_model.safetensors")
+    # One optimizer step in the warm-up moves a weight by about 1e-6: the offset must survive it.
+    shifted = live_before[OFFSET_KEY] + LIVE_OFFSET
+    torch.testing.assert_close(live_after[OFFSET_KEY], shifted, atol=1e-3, rtol=0)
+    # EMA update RESUME_STEPS (diffusers' warm-up decay 1 - RESUME_STEPS^-0.75) from the saved EMA weights.
+    assert int(ema_after["model.ema_updates"]) == int(live_after["model.ema_updates"]) == RESUME_STEPS
+    decay = 1 - RESUME_STEPS**-0.75
+    expected_ema = decay * ema_before[OFFSET_KEY] + (1 - decay) * live_after[OFFSET_KEY]
+    torch.testing.assert_close(ema_after[OFFSET_KEY], expected_ema, atol=1e-5, rtol=0)
 
 
 def test_finetune_from_policy_path(trained, followups, calibration_reference):

@@ -198,7 +198,7 @@ def test_mask_dropout_empties_whole_masks_reproducibly():
             np.testing.assert_array_equal(first, second)  # decided per (episode seed, step)
             assert first.sum() == 0 or (first == 255).sum() >= 3 * 40
             dropped.append(first.sum() == 0)
-            env.step([0.0, 0.0, 0.0, 1.0])
+            env.step(env.state())  # hold the pose
         assert 0 < sum(dropped) < len(dropped)
         env.mask_dropout_p = 1.0
         assert env.render_observation()[f"{KEY}_mask"].sum() == 0
@@ -320,3 +320,60 @@ def test_rendering_only_consumed_steps_gives_a_diffusion_policy_the_same_actions
     assert not np.array_equal(wrong[8:], full[8:])
     with pytest.raises(TypeError, match="preprocessor, postprocessor"):
         evaluate(policy, levels=[0], episodes_per_level=1, camera=camera, progress=False)
+
+
+def test_joint_actions_replay_the_native_expert_exactly():
+    """The expert's native moves and the joint targets that ``joint_command`` derives from them drive the
+    arm through the same states (up to the float32 rounding of the targets); a dry run (``commit=False``)
+    changes nothing."""
+    native = SO101ClutterPickEnv(camera=SMALL, action_space="ee_delta")
+    joint = SO101ClutterPickEnv(camera=SMALL, action_space="joint")
+    try:
+        for env in (native, joint):
+            env.reset(seed=evaluation_seeds(1)[0])
+        experts = native.expert(), joint.expert()
+        for _ in range(30):
+            move = experts[0].act(*native.expert_inputs())
+            np.testing.assert_allclose(experts[1].act(*joint.expert_inputs()), move, atol=1e-3)
+            qpos, ctrl = joint.data.qpos.copy(), joint.data.ctrl.copy()
+            dry = joint.joint_command(move)
+            assert np.array_equal(joint.data.qpos, qpos) and np.array_equal(joint.data.ctrl, ctrl)
+            target = joint.expert_action(move, commit=True)
+            np.testing.assert_array_equal(dry, target)
+            assert target.shape == (6,) and target.dtype == np.float32
+            native.step(move)
+            joint.step(target)
+            np.testing.assert_allclose(joint.state(), native.state(), atol=0.01)
+        assert joint.joint_action_space.shape == (6,)
+        with pytest.raises(ValueError, match="6 finite numbers"):
+            joint.step(move)
+        with pytest.raises(ValueError, match="action_space"):
+            SO101ClutterPickEnv(action_space="torque")
+    finally:
+        native.close()
+        joint.close()
+
+
+def test_joint_targets_move_the_arm_and_the_jaw_in_state_units(env):
+    """A joint target in degrees (gripper 0..100) is where the position actuators take the state."""
+    env.reset(seed=0)
+    target = np.array([10.0, -20.0, 30.0, 60.0, 85.0, 80.0], dtype=np.float32)
+    for _ in range(15):
+        env.step(target)
+    np.testing.assert_allclose(env.state(), target, atol=2.5)
+
+
+def test_evaluation_classifies_every_episode():
+    result = evaluate(ExpertPolicy(), levels=[0, 2], episodes_per_level=2, camera=SMALL, progress=False)
+    for level in result.levels:
+        assert level.episode_outcome == ["success", "success"]
+        assert level.outcomes["success"] == 2 and sum(level.outcomes.values()) == 2
+        trace = level.episode_trace[0]
+        assert trace["min_reach_m"] < 0.03 and trace["max_held_lift_m"] > 0.1 and trace["held_at_end"]
+    assert result.to_dict()["levels"][1]["outcomes"]["success"] == 2
+
+    def stay(observation):  # never moves: the cube is never reached
+        return observation["observation.state"][0].numpy()
+
+    stuck = evaluate(stay, levels=[0], episodes_per_level=1, camera=SMALL, max_episode_steps=5, progress=False)
+    assert stuck.levels[0].episode_outcome == ["never_reached"]

@@ -51,7 +51,8 @@ def test_two_episode_dataset_reads_back_with_the_right_keys(recorded):
     assert item[f"{KEY}_depth"].shape == (1, 120, 160) and item[f"{KEY}_depth"].dtype == torch.float32
     assert item[f"{KEY}_mask"].shape == (3, 120, 160)
     assert set(item[f"{KEY}_mask"].unique().tolist()) == {0.0, 1.0}
-    assert item["observation.state"].shape == (6,) and item["action"].shape == (4,)
+    assert item["observation.state"].shape == (6,) and item["action"].shape == (6,)
+    assert dataset.meta.features["action"]["names"] == dataset.meta.features["observation.state"]["names"]
     assert item["task"] == TASK
     card = (config.root / "README.md").read_text()
     for text in (f"{KEY}_depth", "millimetres", "T_base_color", "DART", str(summary.episode_seeds[0])):
@@ -68,7 +69,7 @@ def test_frames_match_a_replay_of_the_recorded_seed(recorded):
     try:
         env.reset(seed=summary.episode_seeds[0])
         frame = env.render_observation()
-        clean = env.expert().act(*env.expert_inputs())
+        clean = env.joint_command(env.expert().act(*env.expert_inputs()))
     finally:
         env.close()
     item = dataset[0]
@@ -81,15 +82,34 @@ def test_frames_match_a_replay_of_the_recorded_seed(recorded):
     np.testing.assert_array_equal(item["action"].numpy(), clean)
 
 
-def test_labels_are_the_clean_expert_actions(recorded):
+def test_joint_labels_are_the_clean_expert_targets(recorded):
+    """Joint labels: the jaw target is fully open or closed (100 / 0) and the arm targets lie within a
+    few degrees of the state the next frame measures (the position actuators follow their targets; the
+    first move to the top-down pose turns the wrist further)."""
     config, _ = recorded
     data = _table(config.root)
+    actions, states = np.stack(data["action"].to_numpy()), np.stack(data["observation.state"].to_numpy())
+    episodes = data["episode_index"].to_numpy()
+    np.testing.assert_allclose(np.unique(np.round(actions[:, 5], 3)), [0.0, 100.0])
+    same_episode = episodes[1:] == episodes[:-1]
+    lag = np.abs(actions[:-1, :5] - states[1:, :5])[same_episode]
+    assert np.median(lag) < 2.0 and np.percentile(lag, 90) < 10.0
+
+
+def test_ee_delta_labels_are_the_clean_expert_moves(tmp_path):
+    config = RecordConfig(root=tmp_path / "ee", repo_id=REPO_ID, num_episodes=1, seed=3, camera=CAMERA,
+                          distractors=(0, 0), action_space="ee_delta")
+    record_dataset(config, progress=False)
+    data = _table(config.root)
     actions = np.stack(data["action"].to_numpy())
+    assert actions.shape[1] == 4
     # The expert closes the jaw with exact zero deltas (the executed actions carried N(0, 0.1^2) noise
     # there) and commands the jaw fully open or closed.
     assert np.abs(actions[:, :3]).max() <= 1.0
-    assert (np.abs(actions[:, :3]).sum(axis=1) == 0).sum() >= 2 * 10
+    assert (np.abs(actions[:, :3]).sum(axis=1) == 0).sum() >= 10
     assert set(np.unique(actions[:, 3])) == {0.0, 1.0}
+    with pytest.raises(ValueError, match="action_space"):
+        RecordConfig(root=tmp_path / "x", action_space="torque")
 
 
 def _table(root: Path):

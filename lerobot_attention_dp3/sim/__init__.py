@@ -18,7 +18,9 @@ except ImportError as e:  # pragma: no cover - depends on the installed extras
     ) from e
 
 from lerobot_attention_dp3.sim.env import (
-    ACTION_NAMES,
+    ACTION_SPACES,
+    DEFAULT_ACTION_SPACE,
+    EE_DELTA_ACTION_NAMES,
     FPS,
     LIFT_SUCCESS_M,
     ROBOT_TYPE,
@@ -39,7 +41,9 @@ from lerobot_attention_dp3.sim.scene import (
 )
 
 __all__ = [
-    "ACTION_NAMES",
+    "ACTION_SPACES",
+    "DEFAULT_ACTION_SPACE",
+    "EE_DELTA_ACTION_NAMES",
     "DISTRACTOR_SETS",
     "EVAL_DISTRACTORS",
     "FPS",

@@ -6,7 +6,19 @@ same initial states for every policy) under each mask condition, and writes:
 
 - ``results.json``: success counts and rates with Wilson 95 % confidence intervals per level;
 - ``results.md``: the same as a markdown table;
-- ``clutter.png``: success rate against distractor count (the paper's clutter figure).
+- ``clutter.png``: success rate against distractor count (the paper's clutter figure);
+- ``learning_curve.json`` / ``learning_curve.png``: success at 0 distractors of every saved checkpoint
+  (``--save-freq``) against the training step, per variant (``--curve-episodes`` episodes each).
+
+Every evaluated episode is classified (:mod:`lerobot_attention_dp3.sim.outcomes`: never reached the
+cube, pushed it, closed on nothing, grasped and dropped, lifted too little, timed out, collided with a
+distractor); the counts per level are in ``results.json`` and ``results.md``.
+
+Actions are the real SO-101's absolute joint targets by default (``--action-space joint``);
+``--action-space ee_delta`` records and evaluates the simulator's native end-effector moves instead. The
+rollout safety steps are switched off for the simulated arm (``--policy.rollout_safety=false``): their
+default rate limit is a share of the training range per tick, which would slow the simulated arm's
+first move to the top-down pose.
 
 Every stage is resumable: the dataset, each training run (``lerobot-train --resume``) and each
 evaluation are kept in ``--output`` and skipped when complete.
@@ -33,6 +45,7 @@ import sys
 import time
 from pathlib import Path
 
+from lerobot_attention_dp3.sim.outcomes import OUTCOMES
 from lerobot_attention_dp3.sim.record import DEFAULT_REPO_ID as REPO_ID
 
 VARIANTS: dict[str, list[str]] = {
@@ -92,6 +105,7 @@ def train(variant: str, dataset: Path, run: Path, args: argparse.Namespace) -> P
             f"--policy.num_points={args.num_points}",
             f"--policy.target_points={target_points(variant)}",
             f"--policy.scheduler_warmup_steps={min(500, args.steps // 10)}",
+            "--policy.rollout_safety=false",
             "--policy.push_to_hub=false",
             f"--policy.device={args.device}",
             f"--dataset.repo_id={REPO_ID}",
@@ -119,8 +133,12 @@ def mask_condition(name: str) -> dict:
     raise ValueError(f"mask condition {name!r}: use gt, hsv or dropout:P (0 <= P <= 1).")
 
 
-def evaluate_variant(checkpoint: Path, mask: str, out: Path, args: argparse.Namespace) -> dict:
-    """Evaluate one checkpoint under one mask condition (cached in ``out``)."""
+def evaluate_variant(
+    checkpoint: Path, mask: str, out: Path, args: argparse.Namespace, levels: list[int] | None = None,
+    episodes: int | None = None,
+) -> dict:
+    """Evaluate one checkpoint under one mask condition (cached in ``out``); ``levels`` and ``episodes``
+    default to ``--levels`` and ``--eval-episodes``."""
     if out.is_file():
         return json.loads(out.read_text())
     from lerobot_attention_dp3.sim.evaluate import evaluate, load_lerobot_policy
@@ -128,16 +146,60 @@ def evaluate_variant(checkpoint: Path, mask: str, out: Path, args: argparse.Name
 
     result = evaluate(
         load_lerobot_policy(checkpoint, args.device),
-        levels=args.levels,
-        episodes_per_level=args.eval_episodes,
+        levels=args.levels if levels is None else levels,
+        episodes_per_level=args.eval_episodes if episodes is None else episodes,
         camera=RGBDCameraConfig(width=args.width, height=args.height),
         max_episode_steps=args.max_episode_steps,
         device=args.device,
+        action_space=args.action_space,
         **mask_condition(mask),
     ).to_dict()
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def learning_curve(variant: str, run: Path, out_dir: Path, args: argparse.Namespace) -> list[dict]:
+    """Success at 0 distractors of every saved checkpoint of ``run``: ``[{"step", "successes",
+    "episodes", "success_rate", "ci95", "outcomes"}]`` in step order (each evaluation cached)."""
+    points = []
+    for checkpoint in sorted((run / "checkpoints").glob("[0-9]*")):
+        step = int(checkpoint.name)
+        result = evaluate_variant(
+            checkpoint / "pretrained_model", "gt", out_dir / f"{variant}__step{step}.json", args,
+            levels=[0], episodes=args.curve_episodes,
+        )
+        level = result["levels"][0]
+        points.append({
+            "step": step, "successes": level["successes"], "episodes": level["episodes"],
+            "success_rate": level["success_rate"], "ci95": list(wilson_interval(level["successes"], level["episodes"])),
+            "outcomes": level["outcomes"],
+        })
+    return points
+
+
+def plot_learning_curves(curves: dict[str, list[dict]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for name, points in curves.items():
+        steps = [p["step"] for p in points]
+        rates = [p["success_rate"] for p in points]
+        lo = [p["success_rate"] - p["ci95"][0] for p in points]
+        hi = [p["ci95"][1] - p["success_rate"] for p in points]
+        ax.errorbar(steps, rates, yerr=[lo, hi], marker="o", capsize=3, label=name)
+    ax.set_xlabel("training step")
+    ax.set_ylabel("success rate at 0 distractors (95 % CI)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("SO-101 pick (simulation): learning curves")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def summarise(results: dict[str, dict], levels: list[int]) -> dict:
@@ -149,7 +211,7 @@ def summarise(results: dict[str, dict], levels: list[int]) -> dict:
             lo, hi = wilson_interval(level["successes"], level["episodes"])
             rows[str(level["level"])] = {
                 "successes": level["successes"], "episodes": level["episodes"],
-                "success_rate": level["success_rate"], "ci95": [lo, hi],
+                "success_rate": level["success_rate"], "ci95": [lo, hi], "outcomes": level["outcomes"],
             }
         summary[name] = {"levels": rows, "mean_success_rate": sum(r["success_rate"] for r in rows.values()) / len(rows)}
     return summary
@@ -164,6 +226,13 @@ def markdown_table(summary: dict, levels: list[int]) -> str:
             r = row["levels"][str(level)]
             cells.append(f"{r['success_rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] ({r['successes']}/{r['episodes']})")
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {row['mean_success_rate']:.2f} |")
+    lines += ["", "Outcome of every episode (counts per level, classes of `lerobot_attention_dp3.sim.outcomes`):", "",
+              "| policy / masks | level | " + " | ".join(o.replace("_", " ") for o in OUTCOMES) + " |",
+              "|" + "---|" * (len(OUTCOMES) + 2)]
+    for name, row in summary.items():
+        for level in levels:
+            counts = row["levels"][str(level)]["outcomes"]
+            lines.append(f"| {name} | {level} | " + " | ".join(str(counts[o]) for o in OUTCOMES) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -191,6 +260,19 @@ def plot(summary: dict, levels: list[int], path: Path) -> None:
     plt.close(fig)
 
 
+def _check_dataset_action_space(dataset: Path, action_space: str) -> None:
+    """Refuse to reuse a dataset folder recorded in another action space (the benchmark resumes by folder)."""
+    from lerobot_attention_dp3.sim.env import ACTION_SPACES
+
+    names = json.loads((dataset / "meta" / "info.json").read_text())["features"]["action"]["names"]
+    if list(names) != list(ACTION_SPACES[action_space]):
+        recorded = next((k for k, v in ACTION_SPACES.items() if list(v) == list(names)), names)
+        raise SystemExit(
+            f"error: {dataset} holds {recorded} actions but --action-space is {action_space}: use another "
+            "--output for this action space, or delete the folder to record it again."
+        )
+
+
 def run(args: argparse.Namespace) -> dict:
     from lerobot_attention_dp3.sim.record import RecordConfig, record_dataset
     from lerobot_attention_dp3.sim.scene import RGBDCameraConfig
@@ -202,11 +284,16 @@ def run(args: argparse.Namespace) -> dict:
     if not dataset.exists():
         record_dataset(RecordConfig(
             root=dataset, repo_id=REPO_ID, num_episodes=args.episodes, seed=args.seed,
-            camera=RGBDCameraConfig(width=args.width, height=args.height),
+            camera=RGBDCameraConfig(width=args.width, height=args.height), dart_sigma=args.dart_sigma,
+            action_space=args.action_space,
         ))
-    results = {}
+    _check_dataset_action_space(dataset, args.action_space)
+    results, curves = {}, {}
     for variant in args.variants:
-        checkpoint = train(variant, dataset, output / "train" / variant, args)
+        run_dir = output / "train" / variant
+        checkpoint = train(variant, dataset, run_dir, args)
+        if args.curve_episodes > 0:
+            curves[variant] = learning_curve(variant, run_dir, output / "eval" / "curve", args)
         # dp3 reads no mask: one evaluation is enough for every mask condition.
         for mask in args.masks if variant != "dp3" else args.masks[:1]:
             name = variant if len(args.masks) == 1 or variant == "dp3" else f"{variant} / {mask}"
@@ -217,6 +304,11 @@ def run(args: argparse.Namespace) -> dict:
     table = markdown_table(summary, args.levels)
     (output / "results.md").write_text(table)
     plot(summary, args.levels, output / "clutter.png")
+    if curves:
+        (output / "learning_curve.json").write_text(json.dumps(curves, indent=2) + "\n")
+        plot_learning_curves(curves, output / "learning_curve.png")
+        for name, points in curves.items():
+            print(f"learning curve {name}: " + ", ".join(f"{p['step']}: {p['successes']}/{p['episodes']}" for p in points))
     print(table)
     print(f"results: {output / 'results.json'}\nplot: {output / 'clutter.png'}\n(total {time.perf_counter() - start:.0f} s)")
     return summary
@@ -234,7 +326,17 @@ def parser() -> argparse.ArgumentParser:
         "--steps", type=int, default=1200,
         help="training steps per policy (the default fits the whole run in two hours on a 2-core CPU)",
     )
-    p.add_argument("--save-freq", type=int, default=600)
+    p.add_argument("--save-freq", type=int, default=600, help="checkpoint every this many steps")
+    p.add_argument(
+        "--curve-episodes", type=int, default=20,
+        help="episodes at 0 distractors for every saved checkpoint (the learning curve); 0 skips it",
+    )
+    p.add_argument(
+        "--action-space", default="joint", choices=["joint", "ee_delta"],
+        help="joint: absolute joint targets as lerobot-record stores on a real SO-101; ee_delta: the "
+             "simulator's native end-effector moves",
+    )
+    p.add_argument("--dart-sigma", type=float, default=0.1, help="demonstrations' executed-action noise")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--unet-preset", default="small", help="small on CPU; dp3 for the paper's U-Net on a GPU")
     p.add_argument("--num-points", type=int, default=512, help="DP3 uses 512 in simulation")

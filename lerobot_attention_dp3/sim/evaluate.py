@@ -38,8 +38,16 @@ import torch
 from lerobot.policies.utils import prepare_observation_for_inference
 from tqdm import tqdm
 
-from lerobot_attention_dp3.sim.env import ROBOT_TYPE, TASK, SO101ClutterPickEnv
+from lerobot_attention_dp3.sim.env import (
+    ACTION_SPACES,
+    DEFAULT_ACTION_SPACE,
+    ROBOT_TYPE,
+    TASK,
+    SO101ClutterPickEnv,
+    check_action_space,
+)
 from lerobot_attention_dp3.sim.expert import PickCubeExpert
+from lerobot_attention_dp3.sim.outcomes import EpisodeTrace, classify, outcome_counts
 from lerobot_attention_dp3.sim.scene import DISTRACTOR_SETS, RGBDCameraConfig
 
 EVAL_SEED_BASE = 2_000_000_000  # above every demonstration seed (the recorder stays below 10**9)
@@ -71,15 +79,16 @@ class EvalPolicy(Protocol):
         """Whether ``act`` at control step ``step`` (0-based) reads the observation."""
 
     def act(self, observation: dict[str, Any] | None) -> np.ndarray:
-        """The (4,) native action for this step; ``observation`` (see :func:`policy_observation`) is
-        ``None`` on the steps for which ``needs_observation`` was false."""
+        """The action for this step in the environment's action space ((6,) joint targets or (4,)
+        native moves); ``observation`` (see :func:`policy_observation`) is ``None`` on the steps for
+        which ``needs_observation`` was false."""
 
 
 class LeRobotPolicy:
     """A LeRobot (policy, preprocessor, postprocessor) triple driven like ``lerobot-rollout`` does.
 
     Args:
-        policy: a ``PreTrainedPolicy`` (``select_action`` returns (1, 4) actions).
+        policy: a ``PreTrainedPolicy`` (``select_action`` returns (1, A) actions).
         preprocessor, postprocessor: its processor pipelines.
         render_every_step: render and preprocess every step even when the policy's queues would not read
             the observation (for policies without LeRobot's action-chunk queues).
@@ -121,7 +130,7 @@ class LeRobotPolicy:
 
 
 class CallablePolicy:
-    """A plain function from a policy observation (:func:`policy_observation`) to a (4,) action, called
+    """A plain function from a policy observation (:func:`policy_observation`) to an action, called
     with a freshly rendered observation every step. ``reset`` is called at every episode start if given."""
 
     def __init__(self, fn: Callable[[dict[str, Any]], Any], reset: Callable[[], None] | None = None):
@@ -160,7 +169,7 @@ class ExpertPolicy:
 
     def act(self, observation: dict[str, Any] | None) -> np.ndarray:
         self.observations_seen += observation is not None
-        return self._expert.act(*self._env.expert_inputs())
+        return self._env.expert_action(self._expert.act(*self._env.expert_inputs()), commit=True)
 
 
 def as_eval_policy(policy, render_every_step: bool = False) -> EvalPolicy:
@@ -179,14 +188,14 @@ def as_eval_policy(policy, render_every_step: bool = False) -> EvalPolicy:
         return CallablePolicy(policy)
     raise TypeError(
         f"policy is a {type(policy).__name__}: pass an EvalPolicy, a LeRobot (policy, preprocessor, "
-        "postprocessor) tuple or a function from a policy observation to a (4,) action."
+        "postprocessor) tuple or a function from a policy observation to an action."
     )
 
 
 @dataclass
 class LevelResult:
-    """Outcome at one distractor level: ``successes`` of ``episodes``, per-episode seeds, successes and
-    lengths (control steps)."""
+    """Outcome at one distractor level: ``successes`` of ``episodes``, per-episode seeds, successes,
+    lengths (control steps), outcome classes and measurements (:mod:`~lerobot_attention_dp3.sim.outcomes`)."""
 
     level: int
     episodes: int
@@ -194,6 +203,13 @@ class LevelResult:
     seeds: list[int]
     episode_success: list[bool]
     episode_steps: list[int]
+    episode_outcome: list[str] = field(default_factory=list)
+    episode_trace: list[dict] = field(default_factory=list)
+
+    @property
+    def outcomes(self) -> dict[str, int]:
+        """Episodes per outcome class."""
+        return outcome_counts(self.episode_outcome)
 
     @property
     def success_rate(self) -> float:
@@ -221,6 +237,7 @@ class EvalResult:
         out = asdict(self)
         for level, result in zip(out["levels"], self.levels, strict=True):
             level["success_rate"] = result.success_rate
+            level["outcomes"] = result.outcomes
         return out
 
 
@@ -236,6 +253,8 @@ def evaluate(
     device: str = "cpu",
     render_every_step: bool = False,
     progress: bool = True,
+    action_space: str | None = None,
+    seeds: Sequence[int] | None = None,
 ) -> EvalResult:
     """Run ``episodes_per_level`` episodes at each distractor level and count successes.
 
@@ -249,14 +268,24 @@ def evaluate(
         device: device for observations of a LeRobot policy.
         render_every_step: render every step even for a LeRobot policy with action-chunk queues.
         progress: show a progress bar.
+        action_space: the environment's action space, the one the policy was trained in (``joint`` or
+            ``ee_delta``; :data:`~lerobot_attention_dp3.sim.env.ACTION_SPACES`). ``None``: read from a
+            LeRobot policy's action feature (6 values: joint, 4: ee_delta), else the default (joint).
+        seeds: episode seeds instead of :func:`evaluation_seeds` (``episodes_per_level`` is then ignored),
+            e.g. the demonstrations' own seeds, to tell a policy that cannot repeat its training episodes
+            from one that does not generalise to new cube positions.
     """
     levels = [int(level) for level in levels]
     if not levels or min(levels) < 0:
         raise ValueError(f"levels is {levels}: pass non-negative distractor counts, e.g. 0 1 2 3 4 5.")
     if distractor_set not in DISTRACTOR_SETS:
         raise ValueError(f"distractor_set is {distractor_set!r}: use one of {sorted(DISTRACTOR_SETS)}.")
-    seeds = evaluation_seeds(episodes_per_level)
+    seeds = evaluation_seeds(episodes_per_level) if seeds is None else [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds is empty: pass at least one episode seed.")
     runner = as_eval_policy(policy, render_every_step=render_every_step)
+    if action_space is None:
+        action_space = _policy_action_space(runner)
     env = SO101ClutterPickEnv(
         camera=camera,
         distractor_set=distractor_set,
@@ -264,21 +293,26 @@ def evaluate(
         max_episode_steps=max_episode_steps,
         mask_dropout_p=mask_dropout_p,
         mask_fn=mask_fn,
+        action_space=check_action_space(action_space),
     )
     result = EvalResult()
     start = time.perf_counter()
     try:
         with tqdm(total=len(levels) * len(seeds), desc="evaluation", unit="ep", disable=not progress) as bar:
             for level in levels:
-                success, lengths = [], []
+                success, lengths, traces = [], [], []
                 for seed in seeds:
-                    ok, steps = _run_episode(env, runner, seed, level, device, result)
-                    success.append(ok)
-                    lengths.append(steps)
+                    trace = _run_episode(env, runner, seed, level, device, result)
+                    success.append(trace.success)
+                    lengths.append(env.steps)
+                    traces.append(trace)
                     bar.update(1)
                     bar.set_postfix(level=level, success=f"{sum(success)}/{len(success)}")
                 result.levels.append(
-                    LevelResult(level, len(seeds), sum(success), list(seeds), success, lengths)
+                    LevelResult(
+                        level, len(seeds), sum(success), list(seeds), success, lengths,
+                        [classify(t) for t in traces], [t.to_dict() for t in traces],
+                    )
                 )
     finally:
         env.close()
@@ -286,10 +320,29 @@ def evaluate(
     return result
 
 
-def _run_episode(env, runner: EvalPolicy, seed: int, level: int, device: str, result: EvalResult):
+def _policy_action_space(runner: EvalPolicy) -> str:
+    """The action space whose action size matches a LeRobot policy's action feature (else the default)."""
+    feature = getattr(getattr(getattr(runner, "policy", None), "config", None), "action_feature", None)
+    if feature is None:
+        return DEFAULT_ACTION_SPACE
+    size = feature.shape[0]
+    matches = [name for name, names in ACTION_SPACES.items() if len(names) == size]
+    if not matches:
+        raise ValueError(
+            f"The policy's action has {size} values; the simulator takes {len(ACTION_SPACES['joint'])} joint "
+            f"targets or {len(ACTION_SPACES['ee_delta'])} end-effector moves. Train it on a dataset recorded "
+            "by attention-dp3-sim-record."
+        )
+    return matches[0]
+
+
+def _run_episode(
+    env, runner: EvalPolicy, seed: int, level: int, device: str, result: EvalResult
+) -> EpisodeTrace:
     env.reset(seed=seed, options={"num_distractors": level})
     runner.reset(env)
-    info = {"is_success": False}
+    trace = EpisodeTrace()
+    trace.start(env)
     for step in range(env.max_episode_steps):
         observation = None
         if runner.needs_observation(step):
@@ -302,9 +355,10 @@ def _run_episode(env, runner: EvalPolicy, seed: int, level: int, device: str, re
         result.policy_s += time.perf_counter() - t
         _, _, terminated, truncated, info = env.step(action)
         result.steps += 1
+        trace.update(env, info["is_success"])
         if terminated or truncated:
             break
-    return info["is_success"], env.steps
+    return trace
 
 
 def load_lerobot_policy(path: str | Path, device: str = "cpu"):
@@ -348,6 +402,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--height", type=int, default=RGBDCameraConfig.height, help="image height in pixels")
     parser.add_argument("--max-episode-steps", type=int, default=100)
     parser.add_argument("--mask-dropout", type=float, default=0.0, help="probability of an empty target mask")
+    parser.add_argument(
+        "--action-space", default=None, choices=sorted(ACTION_SPACES),
+        help="the action space the policy was trained in (default: read from the policy's action size; "
+        f"{DEFAULT_ACTION_SPACE} for the expert)",
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--render-every-step", action="store_true", help="render even unused observations")
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
@@ -364,11 +423,14 @@ def main(argv: list[str] | None = None) -> None:
             mask_dropout_p=args.mask_dropout,
             device=args.device,
             render_every_step=args.render_every_step,
+            action_space=args.action_space,
         )
     except (FileNotFoundError, ValueError) as e:
         parser.exit(2, f"error: {e}\n")
     for level in result.levels:
-        print(f"{level.level} distractors: {level.successes}/{level.episodes} ({level.success_rate:.0%})")
+        failures = ", ".join(f"{k} {v}" for k, v in level.outcomes.items() if v and k != "success")
+        print(f"{level.level} distractors: {level.successes}/{level.episodes} ({level.success_rate:.0%})"
+              + (f"; failures: {failures}" if failures else ""))
     print(f"{result.renders} renders in {result.render_s:.1f} s, policy {result.policy_s:.1f} s, ", end="")
     print(f"wall {result.wall_s:.1f} s")
     if args.out is not None:

@@ -35,13 +35,15 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from tqdm import tqdm
 
 from lerobot_attention_dp3.sim.env import (
-    ACTION_NAMES,
+    ACTION_SPACES,
+    DEFAULT_ACTION_SPACE,
     FPS,
     LIFT_SUCCESS_M,
     ROBOT_TYPE,
     STATE_NAMES,
     TASK,
     SO101ClutterPickEnv,
+    check_action_space,
     dataset_features,
 )
 from lerobot_attention_dp3.sim.scene import DISTRACTOR_SETS, RGBDCameraConfig
@@ -69,6 +71,9 @@ class RecordConfig:
         max_episode_steps: episode cap in control steps (10 Hz).
         overwrite: replace an existing ``root``.
         image_writer_threads: threads writing PNG/TIFF frames while the next step renders.
+        action_space: ``"joint"`` (absolute joint targets, degrees and gripper 0..100, as
+            ``lerobot-record`` stores on a real SO-101) or ``"ee_delta"`` (the native ``[dx, dy, dz,
+            grasp]``); see :mod:`lerobot_attention_dp3.sim.env`.
     """
 
     root: Path
@@ -82,8 +87,10 @@ class RecordConfig:
     max_episode_steps: int = 100
     overwrite: bool = False
     image_writer_threads: int = 2
+    action_space: str = DEFAULT_ACTION_SPACE
 
     def __post_init__(self) -> None:
+        check_action_space(self.action_space)
         if self.num_episodes < 1 or self.num_episodes > SEED_STRIDE // 4:
             raise ValueError(f"num_episodes is {self.num_episodes}: record 1..{SEED_STRIDE // 4} episodes.")
         if not 0 <= self.seed < _MAX_SEED:
@@ -128,8 +135,9 @@ def _run_episode(env: SO101ClutterPickEnv, dataset: LeRobotDataset, episode_seed
         perturbation = noise.normal(0.0, dart_sigma, 3)
         if clean[:3].any():  # holds (exact zeros: keep the pose while the jaw closes) stay exact
             executed[:3] = np.clip(clean[:3] + perturbation, -1.0, 1.0)
-        dataset.add_frame({**frame, "action": clean, "task": TASK})
-        _, _, terminated, truncated, info = env.step(executed)
+        label = env.expert_action(clean, commit=False)
+        dataset.add_frame({**frame, "action": label, "task": TASK})
+        _, _, terminated, truncated, info = env.step(env.expert_action(executed, commit=True))
         if terminated or truncated:
             break
     return info["is_success"], env.steps, first_depth
@@ -160,11 +168,12 @@ def record_dataset(config: RecordConfig, progress: bool = True, command: str | N
         num_distractors=config.distractors,
         max_distractors=config.distractors[1],
         max_episode_steps=config.max_episode_steps,
+        action_space=config.action_space,
     )
     dataset = LeRobotDataset.create(
         repo_id=config.repo_id,
         fps=FPS,
-        features=dataset_features(config.camera),
+        features=dataset_features(config.camera, config.action_space),
         root=partial,
         robot_type=ROBOT_TYPE,
         use_videos=False,
@@ -236,6 +245,17 @@ def _check_readback(config: RecordConfig, root: Path, frames: int, first_depth: 
         )
 
 
+_ACTION_MEANING = {
+    "joint": "the clean expert action as absolute joint-position targets, as `lerobot-record` stores on a "
+    "real SO-101: the five arm joints in degrees (the state's convention), gripper target 0..100; the "
+    "targets are the environment's top-down IK solution for the expert's move, executed by the position "
+    "actuators",
+    "ee_delta": "the clean expert action. dx, dy, dz in [-1, 1] move the grasp point's IK target by "
+    "0.025 m per unit in the robot base frame (gripper held pointing down); grasp in [0, 1] is the jaw "
+    "target, 0 = closed, 1 = open",
+}
+
+
 def dataset_card(config: RecordConfig, summary: RecordSummary, calibration: dict, made_by: str) -> str:
     """The dataset's README.md: keys, units, camera, calibration and how it was made (``made_by``: the
     command or call that produced it)."""
@@ -270,10 +290,8 @@ def dataset_card(config: RecordConfig, summary: RecordSummary, calibration: dict
         ),
         (
             "`action`",
-            "float32 (4,)",
-            ", ".join(f"`{n}`" for n in ACTION_NAMES) + ": the clean expert action. dx, dy, dz in [-1, 1] "
-            "move the grasp point's IK target by 0.025 m per unit in the robot base frame (gripper held "
-            "pointing down); grasp in [0, 1] is the jaw target, 0 = closed, 1 = open",
+            f"float32 ({len(ACTION_SPACES[config.action_space])},)",
+            ", ".join(f"`{n}`" for n in ACTION_SPACES[config.action_space]) + ": " + _ACTION_MEANING[config.action_space],
         ),
     ]
     table = "\n".join(f"| {a} | {b} | {c} |" for a, b, c in rows)
@@ -356,6 +374,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--distractor-set", default="train", choices=sorted(DISTRACTOR_SETS))
     parser.add_argument("--dart-sigma", type=float, default=0.1, help="executed-action noise, action units")
     parser.add_argument("--max-episode-steps", type=int, default=100)
+    parser.add_argument(
+        "--action-space", default=DEFAULT_ACTION_SPACE, choices=sorted(ACTION_SPACES),
+        help="joint: absolute joint targets as on the real arm; ee_delta: the native end-effector moves",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --root")
     args = parser.parse_args(argv)
     argv = sys.argv[1:] if argv is None else argv
@@ -374,6 +396,7 @@ def main(argv: list[str] | None = None) -> None:
             dart_sigma=args.dart_sigma,
             max_episode_steps=args.max_episode_steps,
             overwrite=args.overwrite,
+            action_space=args.action_space,
         )
         summary = record_dataset(
             config, command="python -m lerobot_attention_dp3.sim.record " + shlex.join(argv)

@@ -2,7 +2,7 @@
 
 ::
 
-    python -m lerobot_attention_dp3.annotate --repo-id local/src --root SRC \\
+    attention-dp3-annotate --repo-id local/src --root SRC \\
         --output-root DST --output-repo-id local/dst \\
         --segmenter grounded_sam2 --detector PATH_OR_NAME --sam PATH_OR_NAME \\
         [--prompt "red cube"] [--camera front] [--batch-size 8]
@@ -351,7 +351,7 @@ def annotate_dataset(
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m lerobot_attention_dp3.annotate",
+        prog="attention-dp3-annotate",
         description="Copy a LeRobot dataset, adding the target mask observation.images.<camera>_mask.",
     )
     parser.add_argument("--repo-id", required=True, help="source dataset repo id")

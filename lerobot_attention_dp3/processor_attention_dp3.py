@@ -266,7 +266,7 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
             if self.mask_key not in observation:
                 raise KeyError(
                     f"The observation has no '{self.mask_key}'. Annotate the dataset with masks "
-                    "(python -m lerobot_attention_dp3.annotate) or choose a segmenter, or train policy type dp3."
+                    "(attention-dp3-annotate) or choose a segmenter, or train policy type dp3."
                 )
             masks = self._check_mask(torch.as_tensor(observation[self.mask_key], device=depth.device))
         lead = depth.shape[:-2]

@@ -160,3 +160,28 @@ def test_cli_refuses_an_existing_root(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--root", str(tmp_path / "x"), "--distractors", "3-1"])
     assert "use 0 <= low <= high" in capsys.readouterr().err
+
+
+def test_video_storage_reads_back_like_lerobot_record_writes_it(tmp_path):
+    """--video: cameras as LeRobot's default videos (AV1 colour and mask, 12-bit HEVC depth); depth reads
+    back as float millimetres within a few mm, the mask still thresholds to the target."""
+    config = RecordConfig(root=tmp_path / "video", repo_id=REPO_ID, num_episodes=1, seed=3, camera=CAMERA,
+                          distractors=(0, 0), video=True)
+    summary = record_dataset(config, progress=False)
+    dataset = LeRobotDataset(REPO_ID, root=config.root)
+    assert {f["dtype"] for k, f in dataset.meta.features.items() if k.startswith(KEY)} == {"video"}
+    assert dataset.meta.depth_keys == [f"{KEY}_depth"]
+    env = SO101ClutterPickEnv(camera=CAMERA, distractor_set="train", num_distractors=0)
+    try:
+        env.reset(seed=summary.episode_seeds[0])
+        frame = env.render_observation()
+    finally:
+        env.close()
+    item = dataset[0]
+    depth = item[f"{KEY}_depth"][0].numpy()
+    truth = frame[f"{KEY}_depth"][..., 0].astype(np.float32)
+    assert np.median(np.abs(depth - truth)[truth > 0]) < 5.0
+    mask = item[f"{KEY}_mask"][0].numpy() > 0.5
+    truth_mask = frame[f"{KEY}_mask"][..., 0] > 0
+    assert (mask & truth_mask).sum() / (mask | truth_mask).sum() > 0.9
+    assert "video storage" in (config.root / "README.md").read_text()

@@ -90,13 +90,16 @@ def check_action_space(action_space: str) -> str:
     return action_space
 
 
-def dataset_features(camera: RGBDCameraConfig, action_space: str = DEFAULT_ACTION_SPACE) -> dict[str, dict]:
+def dataset_features(
+    camera: RGBDCameraConfig, action_space: str = DEFAULT_ACTION_SPACE, use_video: bool = False
+) -> dict[str, dict]:
     """LeRobot dataset features of this environment, built with LeRobot's own ``hw_to_dataset_features`` as
-    for a real robot with an RGB-D camera: image (not video) storage, the depth key flagged
-    ``info.is_depth_map``; the action's names are those of ``action_space`` (:data:`ACTION_SPACES`)."""
+    for a real robot with an RGB-D camera: image storage, or video with ``use_video`` (as ``lerobot-record``
+    writes by default), the depth key flagged ``info.is_depth_map``; the action's names are those of
+    ``action_space`` (:data:`ACTION_SPACES`)."""
     h, w = camera.height, camera.width
     cameras = {camera.name: (h, w, 3), f"{camera.name}_depth": (h, w, 1), f"{camera.name}_mask": (h, w, 3)}
-    features = hw_to_dataset_features(cameras, "observation", use_video=False)
+    features = hw_to_dataset_features(cameras, "observation", use_video=use_video)
     features.update(hw_to_dataset_features(dict.fromkeys(STATE_NAMES, float), "observation"))
     names = ACTION_SPACES[check_action_space(action_space)]
     features.update(hw_to_dataset_features(dict.fromkeys(names, float), "action"))

@@ -1,10 +1,15 @@
-"""Training speed: steps per second for dp3 and attention_dp3, and the preprocessing share.
+"""Training speed: steps per second for dp3 and attention_dp3, the data-loading and preprocessing shares.
 
 Runs LeRobot's training step by hand (dataloader -> preprocessor -> forward/backward -> AdamW ->
-policy.update) on a synthetic RGB-D dataset, timing the data loading, the preprocessor and the update
-separately, after one warm-up epoch, with the preprocessor's frame cache on (default) and off.
+policy.update) on simulated RGB-D demonstrations (``attention-dp3-sim-record``, 320x240), timing the data
+loading, the preprocessor and the update separately, after one warm-up epoch, for each data path:
+
+- ``stock``: LeRobot 0.6.1's own delta queries (every image column of the 16 action rows decoded);
+- ``backport``: the plugin's single-column queries (``lerobot_attention_dp3.lerobot_backports``);
+- ``video``: the same recording stored as videos, as ``lerobot-record`` writes it, with the backport.
 
     python benchmarks/bench_train.py [--preset small] [--steps 30] [--batch-size 16] [--device cuda]
+        [--paths stock backport video] [--workers 0]
 """
 
 from __future__ import annotations
@@ -16,20 +21,33 @@ import time
 from pathlib import Path
 
 import torch
-from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata, lerobot_dataset
+from lerobot.datasets.dataset_reader import DatasetReader
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from lerobot_attention_dp3 import AttentionDP3Config, DP3Config
-from lerobot_attention_dp3.synthetic import make_dataset
+from lerobot_attention_dp3.lerobot_backports import apply_dataset_query_backport
+from lerobot_attention_dp3.sim.benchmark import WORKSPACE_MAX, WORKSPACE_MIN
+from lerobot_attention_dp3.sim.record import RecordConfig, record_dataset
+from lerobot_attention_dp3.sim.scene import RGBDCameraConfig
 
-BOX = {"workspace_min": [0.0, -0.3, 0.002], "workspace_max": [0.45, 0.3, 0.3]}
+BOX = {"workspace_min": WORKSPACE_MIN, "workspace_max": WORKSPACE_MAX}
+REPO_ID = "local/bench_train"
 
 
-def run(cfg_cls, repo_id: str, root: Path, preset: str, steps: int, batch_size: int, cache_frames: int,
+def use_backport(on: bool) -> None:
+    """Switch LeRobot's dataset reader between the plugin's backport and LeRobot's own class."""
+    if on:
+        apply_dataset_query_backport()
+    else:
+        lerobot_dataset.DatasetReader = DatasetReader
+
+
+def run(cfg_cls, repo_id: str, root: Path, preset: str, steps: int, batch_size: int, workers: int,
         device: str) -> dict:
     cfg = cfg_cls(
-        calibration_file=str(root / "calibration.json"), **BOX, unet_preset=preset, num_points=1024, device=device,
-        point_cloud_cache_frames=cache_frames,
+        calibration_file=str(root / "calibration.json"), **BOX, unet_preset=preset, num_points=512, device=device,
+        rollout_safety=False,
     )
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
     meta = LeRobotDatasetMetadata(repo_id, root=root)
@@ -39,7 +57,10 @@ def run(cfg_cls, repo_id: str, root: Path, preset: str, steps: int, batch_size: 
     policy = make_policy(cfg, ds_meta=dataset.meta)
     preprocessor, _ = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
     optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=True, num_workers=0, drop_last=True)
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, shuffle=True, num_workers=workers, drop_last=True,
+        persistent_workers=workers > 0,
+    )
     phases = {"data": [], "preprocess": [], "update": []}
     it = iter(loader)
     warmup = len(loader)  # one epoch: allocations, and a full cache as in any later epoch
@@ -69,6 +90,7 @@ def run(cfg_cls, repo_id: str, root: Path, preset: str, steps: int, batch_size: 
         "steps_per_s": steps / total,
         **{f"{k}_ms": statistics.mean(v) * 1e3 for k, v in phases.items()},
         "preprocess_share": sum(phases["preprocess"]) / total,
+        "data_share": sum(phases["data"]) / total,
         "frames": len(dataset),
     }
 
@@ -78,20 +100,31 @@ def main() -> None:
     parser.add_argument("--preset", default="small")
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--batch-size", type=int, default=16)
-    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--episodes", type=int, default=4, help="simulated demonstrations to record")
+    parser.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    parser.add_argument("--paths", nargs="+", default=["stock", "backport", "video"],
+                        choices=["stock", "backport", "video"])
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
-        root = make_dataset(Path(tmp) / "ds", num_episodes=args.episodes, width=320, height=240)
-        print(f"synthetic dataset: {args.episodes} episodes, colour 320x240, depth 256x192; batch {args.batch_size}, "
-              f"preset {args.preset}, 1024 points, device {args.device}, {torch.get_num_threads()} threads")
+        roots = {}
+        for video in sorted({p == "video" for p in args.paths}):
+            roots[video] = Path(tmp) / ("video" if video else "image")
+            record_dataset(RecordConfig(root=roots[video], repo_id=REPO_ID, num_episodes=args.episodes,
+                                        camera=RGBDCameraConfig(width=320, height=240), video=video), progress=False)
+        print(f"simulated dataset: {args.episodes} episodes, RGB-D 320x240; batch {args.batch_size}, preset "
+              f"{args.preset}, 512 points, {args.workers} workers, device {args.device}, "
+              f"{torch.get_num_threads()} threads")
         for cfg_cls in (DP3Config, AttentionDP3Config):
-            for label, cache in (("cache on ", 20000), ("cache off", 0)):
-                r = run(cfg_cls, "local/synthetic_rgbd", root, args.preset, args.steps, args.batch_size, cache, args.device)
-                print(f"{cfg_cls.__name__[:-6]:12s} {label}: {r['steps_per_s']:.2f} steps/s "
+            for path in args.paths:
+                use_backport(path != "stock")
+                r = run(cfg_cls, REPO_ID, roots[path == "video"], args.preset, args.steps, args.batch_size,
+                        args.workers, args.device)
+                print(f"{cfg_cls.__name__[:-6]:12s} {path:8s}: {r['steps_per_s']:.2f} steps/s "
                       f"(data {r['data_ms']:.0f} ms, preprocess {r['preprocess_ms']:.0f} ms, update {r['update_ms']:.0f} ms; "
-                      f"preprocessing {r['preprocess_share'] * 100:.0f} % of a step)")
+                      f"data loading {r['data_share'] * 100:.0f} %, preprocessing {r['preprocess_share'] * 100:.0f} % "
+                      "of a step)", flush=True)
     print(f"(run at {time.strftime('%Y-%m-%d %H:%M')})")
 
 

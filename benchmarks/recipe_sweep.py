@@ -27,7 +27,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_attention_dp3 import AttentionDP3Config, DP3Config
 from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
-from lerobot_attention_dp3.sim.benchmark import WORKSPACE_MAX, WORKSPACE_MIN
+from lerobot_attention_dp3.sim.benchmark import WORKSPACE_MAX, WORKSPACE_MIN, plot_learning_curves, wilson_interval
 from lerobot_attention_dp3.sim.evaluate import evaluate
 from lerobot_attention_dp3.sim.scene import RGBDCameraConfig
 
@@ -84,7 +84,7 @@ def main() -> None:
         "--train-seeds", type=int, nargs="*", default=[],
         help="also evaluate on these demonstration seeds (cube where a demonstration had it), e.g. 0 1 2",
     )
-    parser.add_argument("--out", type=Path, help="write the curve as JSON here")
+    parser.add_argument("--out", type=Path, help="write the curve as JSON here (and a PNG plot beside it)")
     parser.add_argument("--save", type=Path, help="save the trained policy and its processors here")
     args = parser.parse_args()
     torch.manual_seed(args.seed)
@@ -128,6 +128,8 @@ def main() -> None:
                               camera=camera, progress=False)
             level = result.levels[0]
             point = {"step": step, "successes": level.successes, "episodes": level.episodes,
+                     "success_rate": level.success_rate,
+                     "ci95": list(wilson_interval(level.successes, level.episodes)),
                      "loss": sum(losses[-50:]) / len(losses[-50:]), "outcomes": level.outcomes, "train_s": train_s,
                      "eval_s": result.wall_s, "min_reach_m": [t["min_reach_m"] for t in level.episode_trace]}
             fails = {k: v for k, v in level.outcomes.items() if v and k != "success"}
@@ -148,6 +150,7 @@ def main() -> None:
             part.save_pretrained(args.save)
     if args.out:
         args.out.write_text(json.dumps({"policy": args.policy, "config": overrides, "curve": curve}, indent=2) + "\n")
+        plot_learning_curves({args.policy: curve}, args.out.with_suffix(".png"))
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ import json
 import pytest
 
 from lerobot_attention_dp3.sim.benchmark import main, mask_condition, wilson_interval
+from lerobot_attention_dp3.sim.outcomes import OUTCOMES
 
 
 def test_wilson_interval_hand_values():
@@ -28,18 +29,31 @@ def test_miniature_benchmark_writes_json_table_and_plot(tmp_path):
         "--output", str(out), "--variants", "attention_dp3", "--episodes", "2", "--steps", "2",
         "--save-freq", "2", "--batch-size", "4", "--unet-preset", "tiny", "--num-points", "128",
         "--eval-episodes", "1", "--levels", "0", "3", "--max-episode-steps", "12", "--width", "160", "--height", "120",
+        "--curve-episodes", "2",
     ])
-    results = json.loads((out / "results.json").read_text())["results"]
-    levels = results["attention_dp3"]["levels"]
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["config"]["action_space"] == "joint"  # the real arm's action space by default
+    info = json.loads((out / "dataset" / "meta" / "info.json").read_text())
+    assert info["features"]["action"]["names"] == info["features"]["observation.state"]["names"]
+    levels = saved["results"]["attention_dp3"]["levels"]
     assert sorted(levels) == ["0", "3"]
     for row in levels.values():
         assert row["episodes"] == 1 and row["successes"] in (0, 1)
         assert row["ci95"] == pytest.approx(list(wilson_interval(row["successes"], 1)))
-    assert "| attention_dp3 |" in (out / "results.md").read_text()
+        assert list(row["outcomes"]) == list(OUTCOMES) and sum(row["outcomes"].values()) == 1
+        assert row["outcomes"]["success"] == row["successes"]
+    table = (out / "results.md").read_text()
+    assert "| attention_dp3 |" in table and "| attention_dp3 | 3 |" in table and "closed on nothing" in table
     assert (out / "clutter.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    curve = json.loads((out / "learning_curve.json").read_text())["attention_dp3"]
+    assert [p["step"] for p in curve] == [2] and curve[0]["episodes"] == 2
+    assert sum(curve[0]["outcomes"].values()) == 2
+    assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     eval_file = out / "eval" / "attention_dp3__gt.json"
     before = eval_file.stat().st_mtime
     main(["--output", str(out), "--variants", "attention_dp3", "--episodes", "2", "--steps", "2", "--save-freq", "2",
           "--batch-size", "4", "--unet-preset", "tiny", "--num-points", "128", "--eval-episodes", "1", "--levels", "0", "3",
-          "--max-episode-steps", "12", "--width", "160", "--height", "120"])
+          "--max-episode-steps", "12", "--width", "160", "--height", "120", "--curve-episodes", "2"])
     assert eval_file.stat().st_mtime == before  # a complete stage is not run again
+    with pytest.raises(SystemExit, match="joint actions but --action-space is ee_delta"):
+        main(["--output", str(out), "--variants", "attention_dp3", "--action-space", "ee_delta", "--steps", "2"])

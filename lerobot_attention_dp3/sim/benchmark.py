@@ -179,24 +179,36 @@ def learning_curve(variant: str, run: Path, out_dir: Path, args: argparse.Namesp
 
 
 def plot_learning_curves(curves: dict[str, list[dict]], path: Path) -> None:
+    """Success at 0 distractors against the training step, one line per variant (``learning_curve``'s points)."""
+    series = {
+        name: ([p["step"] for p in points], [p["success_rate"] for p in points], [p["ci95"] for p in points])
+        for name, points in curves.items()
+    }
+    _errorbar_plot(series, "training step", "success rate at 0 distractors (95 % CI)",
+                   "SO-101 pick (simulation): learning curves", path)
+
+
+def _errorbar_plot(series: dict[str, tuple[list, list[float], list[list[float]]]], xlabel: str, ylabel: str,
+                   title: str, path: Path, xticks: list[int] | None = None) -> None:
+    """One line per ``name: (x, rates, ci95 intervals)`` with Wilson error bars, saved as a PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    for name, points in curves.items():
-        steps = [p["step"] for p in points]
-        rates = [p["success_rate"] for p in points]
-        lo = [p["success_rate"] - p["ci95"][0] for p in points]
-        hi = [p["ci95"][1] - p["success_rate"] for p in points]
-        ax.errorbar(steps, rates, yerr=[lo, hi], marker="o", capsize=3, label=name)
-    ax.set_xlabel("training step")
-    ax.set_ylabel("success rate at 0 distractors (95 % CI)")
+    for name, (x, rates, intervals) in series.items():
+        lo = [rate - ci[0] for rate, ci in zip(rates, intervals, strict=True)]
+        hi = [ci[1] - rate for rate, ci in zip(rates, intervals, strict=True)]
+        ax.errorbar(x, rates, yerr=[lo, hi], marker="o", capsize=3, label=name)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     ax.set_ylim(-0.02, 1.02)
+    if xticks is not None:
+        ax.set_xticks(xticks)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    ax.set_title("SO-101 pick (simulation): learning curves")
+    ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -237,27 +249,14 @@ def markdown_table(summary: dict, levels: list[int]) -> str:
 
 
 def plot(summary: dict, levels: list[int], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    for name, row in summary.items():
-        rates = [row["levels"][str(level)]["success_rate"] for level in levels]
-        lo = [rate - row["levels"][str(level)]["ci95"][0] for rate, level in zip(rates, levels, strict=True)]
-        hi = [row["levels"][str(level)]["ci95"][1] - rate for rate, level in zip(rates, levels, strict=True)]
-        ax.errorbar(levels, rates, yerr=[lo, hi], marker="o", capsize=3, label=name)
-    ax.set_xlabel("distractors at evaluation (kinds unseen in training)")
-    ax.set_ylabel("success rate (95 % CI)")
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_xticks(levels)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("SO-101 pick under clutter (simulation)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    """Success rate against the number of distractors, one line per run (the paper's clutter figure)."""
+    series = {
+        name: (levels, [row["levels"][str(lv)]["success_rate"] for lv in levels],
+               [row["levels"][str(lv)]["ci95"] for lv in levels])
+        for name, row in summary.items()
+    }
+    _errorbar_plot(series, "distractors at evaluation (kinds unseen in training)", "success rate (95 % CI)",
+                   "SO-101 pick under clutter (simulation)", path, xticks=levels)
 
 
 def _check_dataset_action_space(dataset: Path, action_space: str) -> None:
@@ -359,7 +358,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 QUICK = {"variants": ["attention_dp3"], "steps": 300, "save_freq": 300, "batch_size": 16, "levels": [0, 3],
-         "eval_episodes": 10}
+         "eval_episodes": 10, "curve_episodes": 0}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -315,8 +315,7 @@ class SO101ClutterPickEnv(SO101GymEnv):
         box = self.joint_action_space
         targets = np.clip(targets, box.low, box.high)
         self._data.ctrl[self._arm_ctrl_ids] = np.radians(targets[:5])
-        lo, hi = self._gripper_range
-        gripper = lo + (hi - lo) * targets[5] / 100.0
+        gripper = self._gripper_from_percent(targets[5])
         self._data.ctrl[self._gripper_ctrl_id] = np.clip(gripper, *self._gripper_ctrl_range)
         for _ in range(self._n_substeps):
             mujoco.mj_step(self._model, self._data)
@@ -351,9 +350,8 @@ class SO101ClutterPickEnv(SO101GymEnv):
             self._n_substeps, self._data = substeps, data
             if not commit:
                 self._target_ee_pos, self._last_action_was_zero = saved
-        lo, hi = self._gripper_range
         return np.array(
-            [*np.degrees(ctrl[self._arm_ctrl_ids]), 100.0 * (ctrl[self._gripper_ctrl_id] - lo) / (hi - lo)],
+            [*np.degrees(ctrl[self._arm_ctrl_ids]), self._gripper_percent(ctrl[self._gripper_ctrl_id])],
             dtype=np.float32,
         )
 
@@ -392,11 +390,6 @@ class SO101ClutterPickEnv(SO101GymEnv):
         return self._data.sensor("block_pos").data.copy()
 
     @property
-    def grasp_position(self) -> np.ndarray:
-        """(3,) the grasp point between the jaws (the point the native action moves), base frame, metres."""
-        return np.asarray(self.ik_point_pos, dtype=np.float64).copy()
-
-    @property
     def gripper_position(self) -> np.ndarray:
         """(3,) the gripper frame that :meth:`is_success` measures the cube's distance to, metres."""
         return self._data.sensor("so101/ee_pos").data.copy()
@@ -413,9 +406,17 @@ class SO101ClutterPickEnv(SO101GymEnv):
     def state(self) -> np.ndarray:
         """(6,) float32 motor positions: five arm joints in degrees, gripper opening 0..100."""
         arm = np.degrees(self._data.qpos[self._arm_dof_ids])
+        return np.array([*arm, self._gripper_percent(self._data.qpos[self._gripper_qpos_adr])], dtype=np.float32)
+
+    def _gripper_percent(self, position: float) -> float:
+        """A gripper joint position (radians) as the state's and the joint action's 0..100 opening."""
         lo, hi = self._gripper_range
-        gripper = 100.0 * (self._data.qpos[self._gripper_qpos_adr] - lo) / (hi - lo)
-        return np.array([*arm, gripper], dtype=np.float32)
+        return 100.0 * (position - lo) / (hi - lo)
+
+    def _gripper_from_percent(self, percent: float) -> float:
+        """The inverse of :meth:`_gripper_percent`: a 0..100 opening as a gripper joint position."""
+        lo, hi = self._gripper_range
+        return lo + (hi - lo) * percent / 100.0
 
     def _state_obs(self) -> dict[str, np.ndarray]:
         return {"observation.state": self.state()}

@@ -92,7 +92,7 @@ class EpisodeTrace:
         lift = env.cube_lift()
         held = env.cube_held()
         jaw = float(env.state()[5])
-        grasp = env.grasp_position
+        grasp = env.ik_point_pos
         self.min_reach_m = min(self.min_reach_m, float(np.linalg.norm(grasp - cube)))
         self.min_xy_m = min(self.min_xy_m, float(np.linalg.norm(grasp[:2] - cube[:2])))
         self.max_lift_m = max(self.max_lift_m, lift)

@@ -406,7 +406,8 @@ class SO101ClutterPickEnv(SO101GymEnv):
     def state(self) -> np.ndarray:
         """(6,) float32 motor positions: five arm joints in degrees, gripper opening 0..100."""
         arm = np.degrees(self._data.qpos[self._arm_dof_ids])
-        return np.array([*arm, self._gripper_percent(self._data.qpos[self._gripper_qpos_adr])], dtype=np.float32)
+        gripper = self._gripper_percent(self._data.qpos[self._gripper_qpos_adr])
+        return np.array([*arm, gripper], dtype=np.float32)
 
     def _gripper_percent(self, position: float) -> float:
         """A gripper joint position (radians) as the state's and the joint action's 0..100 opening."""

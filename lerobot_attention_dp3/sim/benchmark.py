@@ -11,8 +11,8 @@ same initial states for every policy) under each mask condition, and writes:
   (``--save-freq``) against the training step, per variant (``--curve-episodes`` episodes each).
 
 Every evaluated episode is classified (:mod:`lerobot_attention_dp3.sim.outcomes`: never reached the
-cube, pushed it, closed on nothing, grasped and dropped, lifted too little, timed out, collided with a
-distractor); the counts per level are in ``results.json`` and ``results.md``.
+cube, stalled above it, pushed it, closed on nothing, grasped and dropped, lifted too little, timed out,
+collided with a distractor); the counts per level are in ``results.json`` and ``results.md``.
 
 Actions are the real SO-101's absolute joint targets by default (``--action-space joint``);
 ``--action-space ee_delta`` records and evaluates the simulator's native end-effector moves instead. The

@@ -172,14 +172,15 @@ def learning_curve(variant: str, run: Path, out_dir: Path, args: argparse.Namesp
         level = result["levels"][0]
         points.append({
             "step": step, "successes": level["successes"], "episodes": level["episodes"],
-            "success_rate": level["success_rate"], "ci95": list(wilson_interval(level["successes"], level["episodes"])),
+            "success_rate": level["success_rate"],
+            "ci95": list(wilson_interval(level["successes"], level["episodes"])),
             "outcomes": level["outcomes"],
         })
     return points
 
 
 def plot_learning_curves(curves: dict[str, list[dict]], path: Path) -> None:
-    """Success at 0 distractors against the training step, one line per variant (``learning_curve``'s points)."""
+    """Success at 0 distractors against the training step, one line per variant (:func:`learning_curve`)."""
     series = {
         name: ([p["step"] for p in points], [p["success_rate"] for p in points], [p["ci95"] for p in points])
         for name, points in curves.items()
@@ -238,7 +239,8 @@ def markdown_table(summary: dict, levels: list[int]) -> str:
             r = row["levels"][str(level)]
             cells.append(f"{r['success_rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] ({r['successes']}/{r['episodes']})")
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {row['mean_success_rate']:.2f} |")
-    lines += ["", "Outcome of every episode (counts per level, classes of `lerobot_attention_dp3.sim.outcomes`):", "",
+    lines += ["", "Outcome of every episode (counts per level, classes of `lerobot_attention_dp3.sim.outcomes`):",
+              "",
               "| policy / masks | level | " + " | ".join(o.replace("_", " ") for o in OUTCOMES) + " |",
               "|" + "---|" * (len(OUTCOMES) + 2)]
     for name, row in summary.items():
@@ -307,7 +309,8 @@ def run(args: argparse.Namespace) -> dict:
         (output / "learning_curve.json").write_text(json.dumps(curves, indent=2) + "\n")
         plot_learning_curves(curves, output / "learning_curve.png")
         for name, points in curves.items():
-            print(f"learning curve {name}: " + ", ".join(f"{p['step']}: {p['successes']}/{p['episodes']}" for p in points))
+            steps = ", ".join(f"{p['step']}: {p['successes']}/{p['episodes']}" for p in points)
+            print(f"learning curve {name}: {steps}")
     print(table)
     print(f"results: {output / 'results.json'}\nplot: {output / 'clutter.png'}\n(total {time.perf_counter() - start:.0f} s)")
     return summary

@@ -26,7 +26,7 @@ from bench_policy import read_bandwidth_gbs
 from test_modeling import ACTION_DIM, batch, config
 
 from lerobot_attention_dp3 import DP3Config, DP3Policy
-from lerobot_attention_dp3.modeling_attention_dp3 import _GemmInference
+from lerobot_attention_dp3.inference import GemmInference
 
 GEMM_OPS = ("mkl::_mkl_linear", "mkldnn::_linear_pointwise", "aten::addmm", "aten::mm")
 
@@ -73,18 +73,18 @@ def main() -> None:
 def replay(policy: DP3Policy, obs: dict, noise: torch.Tensor, repeats: int) -> None:
     """Record one denoising step's convolution products, replay them and print each shape's rate."""
     calls = []
-    matmul = _GemmInference._matmul
+    matmul = GemmInference._matmul
 
     def record(self, rows, weight, bias):
         calls.append((self, rows.clone(), weight, bias))
         return matmul(self, rows, weight, bias)
 
-    _GemmInference._matmul = record
+    GemmInference._matmul = record
     try:
         policy.reset()
         policy.select_action(obs, noise=noise)
     finally:
-        _GemmInference._matmul = matmul
+        GemmInference._matmul = matmul
     step = calls[: len(calls) // policy.config.num_inference_steps]
 
     seconds: dict[tuple, float] = defaultdict(float)

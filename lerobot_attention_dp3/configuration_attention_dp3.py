@@ -160,6 +160,9 @@ class AttentionDP3Config(PreTrainedConfig):
     safety_max_repeated_depth_frames: int = 10
     safety_min_valid_depth_fraction: float = 0.05
 
+    # Sample through lerobot_attention_dp3.inference's kernels, on a copy of the U-Net: convolutions as
+    # GEMMs on CPU, each FiLM product once per chunk. False samples with LeRobot's stock layers, as trained.
+    fast_inference: bool = True
     # Inference precision: "float32" or "bfloat16" (halves the weight traffic that bounds CPU latency)
     inference_dtype: str = "float32"
     # CPU inference through pre-packed copies of the U-Net's large weights (MKL for float32, oneDNN for
@@ -256,8 +259,9 @@ class AttentionDP3Config(PreTrainedConfig):
             raise ValueError(f"prediction_type={self.prediction_type!r}: use 'sample' (DP3) or 'epsilon'.")
         if self.inference_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"inference_dtype={self.inference_dtype!r}: use 'float32' or 'bfloat16'.")
-        if not isinstance(self.compile_model, bool):
-            raise ValueError(f"compile_model={self.compile_model!r}: use true or false.")
+        for name in ("compile_model", "fast_inference", "cpu_packed_weights"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}={getattr(self, name)!r}: use true or false.")
         if self.num_inference_steps > self.num_train_timesteps:
             raise ValueError("num_inference_steps cannot exceed num_train_timesteps.")
         if self.uses_attention:

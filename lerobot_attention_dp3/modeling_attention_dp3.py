@@ -8,7 +8,11 @@ built from DP3's components:
 - ``StateEncoder``: ``Linear-ReLU-Linear`` (DP3).
 - ``TriFieldEncoder``: the attention branch (paper 3.3): one PointNet-style encoder per field, fused by
   a linear layer into ``z_attn``; or one shared encoder; or nothing (``early`` fusion / ``dp3``).
-- LeRobot's ``DiffusionConditionalUnet1d`` (FiLM conditional U-Net 1D) and diffusers' DDIM scheduler.
+- LeRobot's ``DiffusionConditionalUnet1d`` (FiLM conditional U-Net 1D) with its own layers, and diffusers'
+  DDIM scheduler.
+
+This module is what trains, saves and loads. Sampling goes through an inference copy of the U-Net
+(bf16, CPU GEMM kernels, compiled) that :mod:`lerobot_attention_dp3.inference` derives from it.
 
 The U-Net is conditioned on ``c = [z_pc, z_state, z_attn]`` for each of the ``n_obs_steps`` frames.
 """
@@ -16,19 +20,14 @@ The U-Net is conditioned on ``c = [z_pc, z_state, z_attn]`` for each of the ``n_
 from __future__ import annotations
 
 import copy
-import logging
 from collections import deque
-from contextlib import contextmanager
 from pathlib import Path
 
 import torch
 from diffusers.schedulers.scheduling_ddim import DDIMScheduler
 from diffusers.training_utils import EMAModel
 from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
-from lerobot.policies.diffusion.modeling_diffusion import (
-    DiffusionConditionalResidualBlock1d,
-    DiffusionConditionalUnet1d,
-)
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUnet1d
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_STATE
@@ -42,8 +41,8 @@ from .configuration_attention_dp3 import (
     AttentionDP3Config,
     DP3Config,
 )
+from .inference import InferenceUnets
 
-logger = logging.getLogger(__name__)
 
 # The live (trained) weights of a checkpoint kept with an EMA, next to model.safetensors (the EMA weights).
 LIVE_WEIGHTS_FILE = "live_model.safetensors"
@@ -118,252 +117,6 @@ class TriFieldEncoder(nn.Module):
         return self.fuse(torch.cat([enc(x) for enc, x in zip(self.encoders, inputs, strict=True)], dim=-1))
 
 
-def _mkl_packed_linear(rows: Tensor, packed: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-    return torch.ops.mkl._mkl_linear(rows.contiguous(), packed, weight, bias, rows.shape[0])
-
-
-def _onednn_packed_linear(rows: Tensor, packed: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-    return torch.ops.mkldnn._linear_pointwise(rows.contiguous(), packed, bias, "none", [], "")
-
-
-# Pre-packed GEMMs of this torch build, by dtype: ``(pack(weight, rows), product(rows, packed, weight,
-# bias))``. x86 wheels have MKL's (float32) and oneDNN's (bfloat16, where the CPU has bf16 support);
-# ARM and macOS builds have neither and use the plain product.
-_PACKED_GEMMS = {}
-if torch.backends.mkl.is_available() and hasattr(torch.ops.mkl, "_mkl_reorder_linear_weight"):
-    _PACKED_GEMMS[torch.float32] = (torch.ops.mkl._mkl_reorder_linear_weight, _mkl_packed_linear)
-if (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_reorder_linear_weight")
-        and getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)()):
-    _PACKED_GEMMS[torch.bfloat16] = (torch.ops.mkldnn._reorder_linear_weight, _onednn_packed_linear)
-
-
-class _GemmInference:
-    """Matrix product of the convolutions below, with a pre-packed weight for CPU inference.
-
-    At batch 1 the U-Net's products are ``(4..16, K) x (K, N)`` with weights of up to 84 MB: PyTorch's
-    ``addmm`` repacks the whole weight on every call and streams it at about 13 GB/s on this project's
-    CPU, while MKL's pre-packed GEMM (what ``torch.compile`` uses on CPU) reaches about 19-21 GB/s; for
-    bfloat16 weights oneDNN's pre-packed product streams about 12 % faster than the plain one. The packed
-    copy is built on the first inference call, rebuilt whenever the weight changes (an optimiser step,
-    ``load_state_dict``, ``.to()``) or the row count does, and is never saved or deep-copied. It costs
-    memory (about the weight's size again), so ``pack_weights=False`` turns it off. Weights under
-    ``PACK_MIN_WEIGHTS`` elements (4 MB in float32, the size of this CPU's L2) are left alone: the small
-    presets run from cache, where packing measured slower.
-    """
-
-    PACK_MIN_WEIGHTS = 2**20
-    pack_weights: bool = False
-    _packed: tuple[tuple, Tensor] | None = None
-
-    def _matmul(self, rows: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-        """``rows (M, K) @ weight (N, K)^T + bias``: ``(M, N)``."""
-        gemm = _PACKED_GEMMS.get(rows.dtype)
-        if not (self.pack_weights and gemm is not None and not torch.is_grad_enabled()
-                and weight.numel() >= self.PACK_MIN_WEIGHTS):
-            return nn.functional.linear(rows, weight, bias)
-        pack, product = gemm
-        key = (rows.shape[0], rows.dtype, self.weight.data_ptr(), self.weight._version)
-        if self._packed is None or self._packed[0] != key:
-            self._packed = None  # free the stale copy before packing a new one
-            self._packed = (key, pack(weight.contiguous(), rows.shape[0]))
-        return product(rows, self._packed[1], weight, bias)
-
-    def __getstate__(self):
-        state = super().__getstate__()
-        return {**state, "_packed": None}
-
-
-class MatmulConv1d(_GemmInference, nn.Conv1d):
-    """``nn.Conv1d`` that runs as unfold + one matrix product on CPU (same parameters and state dict).
-
-    Written here because no library offers it: PyTorch's CPU ``conv1d`` has no fast bfloat16 path at
-    DP3's shapes (batch 1, 4-16 time steps, up to 2048 x 2048 x 5 kernels: 2.5 s per 10-step chunk of the
-    default U-Net on this project's CPU, against 0.45 s through the GEMM, which uses the CPU's bf16
-    matrix units), and a GEMM can use a pre-packed weight (see :class:`_GemmInference`). Results match
-    ``nn.Conv1d``.
-    """
-
-    def forward(self, x: Tensor) -> Tensor:
-        if x.device.type != "cpu" or self.groups != 1 or self.dilation != (1,) or self.padding_mode != "zeros":
-            return super().forward(x)
-        (k,), (stride,), (pad,) = self.kernel_size, self.stride, self.padding
-        columns = nn.functional.pad(x, (pad, pad)).unfold(2, k, stride)  # (B, C, L_out, k)
-        length = columns.shape[2]
-        columns = columns.permute(0, 2, 1, 3).reshape(x.shape[0] * length, -1)  # (B * L_out, C * k)
-        out = self._matmul(columns, self.weight.reshape(self.out_channels, -1), self.bias)
-        return out.reshape(x.shape[0], length, self.out_channels).transpose(1, 2)
-
-
-class MatmulConvTranspose1d(_GemmInference, nn.ConvTranspose1d):
-    """``nn.ConvTranspose1d`` as one matrix product + ``fold`` on CPU (same parameters and state dict).
-
-    Written here for the same reason as :class:`MatmulConv1d`: PyTorch's CPU transposed convolution
-    (``slow_conv_transpose2d``) reads the U-Net's 1024 x 1024 x 4 up-sampling kernels at about 4 GB/s.
-    Every input step ``s`` contributes ``x[:, s] @ W`` (``C_out x k`` values) to output steps
-    ``s * stride - padding + 0..k-1``; ``fold`` sums those overlapping contributions.
-    """
-
-    def forward(self, x: Tensor, output_size: list[int] | None = None) -> Tensor:
-        if (x.device.type != "cpu" or output_size is not None or self.groups != 1 or self.dilation != (1,)
-                or self.padding_mode != "zeros"):
-            return super().forward(x, output_size)
-        (k,), (stride,), (pad,), (extra,) = self.kernel_size, self.stride, self.padding, self.output_padding
-        batch, _, length = x.shape
-        rows = x.transpose(1, 2).reshape(batch * length, self.in_channels)  # (B * L, C_in)
-        weight = self.weight.reshape(self.in_channels, self.out_channels * k).t()  # (C_out * k, C_in)
-        contributions = self._matmul(rows, weight, None).reshape(batch, length, -1).transpose(1, 2)
-        full = (length - 1) * stride + k
-        out = nn.functional.fold(contributions, (1, full + extra), (1, k), stride=(1, stride))  # (B, C_out, 1, .)
-        out = out[:, :, 0, pad : full + extra - pad]
-        return out + self.bias[:, None] if self.bias is not None else out
-
-
-def _use_matmul_convs(module: nn.Module, pack_weights: bool) -> None:
-    """Replace every ``nn.Conv1d`` / ``nn.ConvTranspose1d`` below ``module`` by its GEMM form (same weights)."""
-    for name, child in module.named_children():
-        if type(child) is nn.Conv1d:
-            fast = MatmulConv1d(
-                child.in_channels, child.out_channels, child.kernel_size, child.stride, child.padding,
-                child.dilation, child.groups, child.bias is not None, child.padding_mode,
-            )
-        elif type(child) is nn.ConvTranspose1d:
-            fast = MatmulConvTranspose1d(
-                child.in_channels, child.out_channels, child.kernel_size, child.stride, child.padding,
-                child.output_padding, child.groups, child.bias is not None, child.dilation, child.padding_mode,
-            )
-        else:
-            _use_matmul_convs(child, pack_weights)
-            continue
-        fast.load_state_dict(child.state_dict())
-        fast.pack_weights = pack_weights
-        setattr(module, name, fast)
-
-
-class FiLMSchedule:
-    """The U-Net conditioning vectors ``(S, B, D)`` of one sampling run's ``S`` steps (None where no
-    encoder uses them); ``step`` is the step of the next U-Net call, set by the sampling loop."""
-
-    def __init__(self, conds: Tensor | None):
-        self.conds = conds
-        self.step = 0
-        self._valid: bool | None = None
-
-    def serves(self, cond: Tensor) -> bool:
-        """Whether the precomputed rows answer ``cond`` ``(B, D)``, the U-Net's conditioning this call.
-
-        The first call compares values (once per run: on a GPU each comparison waits for the device);
-        if the U-Net built its vector differently, the whole run falls back to computing as usual.
-        """
-        if self._valid is None:
-            self._valid = cond.shape == self.conds[self.step].shape and torch.equal(cond, self.conds[self.step])
-            if not self._valid:
-                logger.warning("The U-Net's FiLM conditioning differs from the precomputed one; computing it per step.")
-        return self._valid
-
-
-class FiLMEncoder(nn.Sequential):
-    """A residual block's FiLM encoder (LeRobot's ``Mish`` + ``Linear``, same state dict) that can serve a
-    whole sampling run from one matrix product.
-
-    DDIM step ``s`` conditions every block on ``c_s = [step_embedding(t_s), global_cond]``, all known
-    before sampling starts. Inside :func:`film_schedule` each encoder evaluates every ``c_s`` at once (one
-    pass over its weight per chunk instead of one per step: 44 MB a step at DP3's U-Net) and step ``s``
-    takes its row.
-    """
-
-    schedule: FiLMSchedule | None = None
-    _rows: Tensor | None = None
-
-    def forward(self, cond: Tensor) -> Tensor:
-        if self.schedule is not None and self.schedule.serves(cond):
-            return self._rows[self.schedule.step]
-        return super().forward(cond)
-
-
-@contextmanager
-def film_schedule(unet: nn.Module, global_cond: Tensor, timesteps: list[Tensor]):
-    """Within the block, ``unet``'s FiLM encoders answer step ``schedule.step`` of a sampling run over
-    ``timesteps`` (each ``(B,)``) from rows computed here, one product per encoder. Yields the
-    :class:`FiLMSchedule`. A U-Net without FiLM encoders (the compiled copy) gets nothing computed."""
-    encoders = [m for m in unet.modules() if isinstance(m, FiLMEncoder)]
-    # Every step's conditioning ``(S, B, D)``, built as the U-Net's forward builds it.
-    conds = (torch.stack([torch.cat([unet.diffusion_step_encoder(t), global_cond], dim=-1) for t in timesteps])
-             if encoders else None)
-    schedule = FiLMSchedule(conds)
-    for encoder in encoders:
-        encoder._rows = nn.Sequential.forward(encoder, conds.flatten(0, 1)).unflatten(0, conds.shape[:2])
-        encoder.schedule = schedule
-    try:
-        yield schedule
-    finally:
-        for encoder in encoders:
-            encoder.schedule, encoder._rows = None, None
-
-
-def _use_film_encoders(unet: nn.Module) -> None:
-    """Make every residual block's ``cond_encoder`` a :class:`FiLMEncoder` (same modules and weights)."""
-    for block in unet.modules():
-        if isinstance(block, DiffusionConditionalResidualBlock1d):
-            block.cond_encoder = FiLMEncoder(*block.cond_encoder)
-
-
-def _inference_copy(unet: nn.Module, dtype: torch.dtype) -> nn.Module:
-    """An eval-mode copy of ``unet`` for sampling: its float tensors cast to ``dtype`` (bfloat16: a copy of
-    half the size), or shared with ``unet`` (float32: no second copy of the weights)."""
-    tensors = (*unet.parameters(), *unet.buffers())
-    if dtype == torch.float32:
-        memo = {id(t): t for t in tensors}
-    else:
-        # Deep-copy with every float tensor already cast, so no second float32 copy is ever made.
-        memo = {id(t): t.detach().to(dtype) if t.is_floating_point() else t.detach().clone() for t in tensors}
-        memo.update({id(p): nn.Parameter(memo[id(p)], requires_grad=False) for p in unet.parameters()})
-    copied = copy.deepcopy(unet, memo).eval()
-    if dtype != torch.float32:
-        # LeRobot's sinusoidal step embedding always returns float32: cast it for the layers below.
-        copied.diffusion_step_encoder.insert(1, _CastTo(dtype))
-    return copied
-
-
-def _compile_for_inference(unet: nn.Module, example: tuple[Tensor, Tensor, Tensor]) -> nn.Module | None:
-    """``unet``, an inference copy (see :func:`_inference_copy`), with its forward compiled by
-    ``torch.compile`` with frozen weights; compiled now on ``example``
-    ``(sample (B, horizon, A), timestep (B,), global_cond (B, D))``.
-
-    Inductor's ``freezing`` treats the weights as constants: it packs every matrix product's weight and
-    fuses the element-wise operations between them, which eager PyTorch runs one call at a time (about
-    17,000 per chunk at DP3's U-Net). The compiled graph computes the FiLM encoders itself and packs its
-    own weights, so the copy's FiLM schedule and eager packing are turned off. Freezing is switched on
-    around each call rather than through ``torch.compile(options=...)``, which in torch 2.11 compiles
-    without it (plain ``addmm``); a call with a new batch size recompiles frozen too. Returns None,
-    after a warning, where compiling fails (for example without a C++ compiler).
-    """
-    import torch._inductor.config as inductor_config
-
-    for module in unet.modules():
-        if isinstance(module, DiffusionConditionalResidualBlock1d):
-            module.cond_encoder = nn.Sequential(*module.cond_encoder)
-        elif isinstance(module, _GemmInference):
-            module.pack_weights = False
-    compiled = torch.compile(unet.forward, dynamic=False)
-
-    def frozen_forward(*args, **kwargs):
-        with inductor_config.patch(freezing=True):
-            return compiled(*args, **kwargs)
-
-    unet.forward = frozen_forward
-    logger.info("compile_model: compiling the U-Net (35-60 s at DP3's U-Net on a 2-core CPU).")
-    sample, timestep, global_cond = example
-    try:
-        unet(sample, timestep, global_cond=global_cond)
-    except Exception as exc:  # noqa: BLE001 -- any compiler failure: run eagerly instead
-        logger.warning(
-            "compile_model: torch.compile failed (%s: %s); running the U-Net eagerly. Install a C++ "
-            "compiler (for example g++) or set --policy.compile_model=false.", type(exc).__name__, exc,
-        )
-        return None
-    return unet
-
-
 class AttentionDP3Model(nn.Module):
     """Observation encoders + conditional U-Net + DDIM: the whole denoising model.
 
@@ -397,8 +150,6 @@ class AttentionDP3Model(nn.Module):
             cond_per_step += config.field_feature_dim
         self.global_cond_dim = cond_per_step * config.n_obs_steps
         self.unet = DiffusionConditionalUnet1d(config, global_cond_dim=self.global_cond_dim)
-        _use_matmul_convs(self.unet, config.cpu_packed_weights)
-        _use_film_encoders(self.unet)
         self.noise_scheduler = DDIMScheduler(
             num_train_timesteps=config.num_train_timesteps,
             beta_start=config.beta_start,
@@ -437,12 +188,19 @@ class AttentionDP3Model(nn.Module):
             features.append(self.field_encoder(fields, xyz))
         return torch.cat(features, dim=-1).reshape(b, t, -1).flatten(1)
 
+    def sampling_timesteps(self) -> list[int]:
+        """The DDIM timesteps of one sampling run, in calling order (``num_inference_steps`` of them)."""
+        scheduler = copy.copy(self.noise_scheduler)
+        scheduler.set_timesteps(self.config.num_inference_steps)
+        return [int(t) for t in scheduler.timesteps]
+
     def conditional_sample(
         self, batch_size: int, global_cond: Tensor, noise: Tensor | None = None, unet: nn.Module | None = None
     ) -> Tensor:
         """DDIM sampling of a normalised action trajectory ``(B, horizon, A)``, in ``unet``'s dtype.
 
-        ``unet`` defaults to ``self.unet``; the policy passes its bf16 or compiled inference copy.
+        ``unet`` defaults to ``self.unet``; the policy passes its inference copy (see
+        :mod:`lerobot_attention_dp3.inference`), called as the U-Net is.
         """
         unet = self.unet if unet is None else unet
         global_cond = global_cond.to(next(unet.parameters()).dtype)
@@ -454,13 +212,10 @@ class AttentionDP3Model(nn.Module):
         )
         scheduler = copy.copy(self.noise_scheduler)
         scheduler.set_timesteps(self.config.num_inference_steps)
-        timesteps = [torch.full((batch_size,), int(t), dtype=torch.long, device=sample.device)
-                     for t in scheduler.timesteps]
-        with film_schedule(unet, global_cond, timesteps) as film:
-            for step, (t, timestep) in enumerate(zip(scheduler.timesteps, timesteps, strict=True)):
-                film.step = step
-                model_output = unet(sample, timestep, global_cond=global_cond)
-                sample = scheduler.step(model_output, t, sample).prev_sample
+        for t in scheduler.timesteps:
+            timestep = torch.full((batch_size,), int(t), dtype=torch.long, device=sample.device)
+            model_output = unet(sample, timestep, global_cond=global_cond)
+            sample = scheduler.step(model_output, t, sample).prev_sample
         return sample
 
     def generate_actions(
@@ -501,15 +256,6 @@ class AttentionDP3Model(nn.Module):
         return squared.sum() / (valid.sum() * prediction.shape[-1]).clamp_min(1)
 
 
-class _CastTo(nn.Module):
-    def __init__(self, dtype: torch.dtype):
-        super().__init__()
-        self.dtype = dtype
-
-    def forward(self, x: Tensor) -> Tensor:
-        return x.to(self.dtype)
-
-
 def _check_finite(batch: dict[str, Tensor], keys: list[str]) -> None:
     for key in keys:
         if key in batch and not torch.isfinite(batch[key]).all():
@@ -541,10 +287,9 @@ class AttentionDP3Policy(PreTrainedPolicy):
         # (live_model.safetensors), which get_optim_params restores when training resumes.
         self.ema_model: AttentionDP3Model | None = None
         self._ema_schedule = EMAModel([], decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power)
-        # Derived inference weights (the bf16 or compiled U-Net copy, with the key of the weights it was
-        # made from), kept out of the module tree and the state dict.
-        self._inference_cache: dict[str, tuple[tuple, nn.Module]] = {}
-        self._compile_failed = False
+        # The U-Net copy that samples (CPU kernels, bf16, compiled), derived from the weights and cached
+        # out of the module tree and the state dict.
+        self._inference_unets = InferenceUnets(config)
         # A training checkpoint's live weights, restored by get_optim_params (see _load_as_safetensor).
         self._pending_live_weights: Path | None = None
         self.reset()
@@ -575,34 +320,8 @@ class AttentionDP3Policy(PreTrainedPolicy):
         return self.ema_model if self.ema_model is not None else self.model
 
     def _unet_for_inference(self, model: AttentionDP3Model, batch_size: int) -> nn.Module:
-        """The U-Net that samples a batch of ``batch_size``: ``model.unet``, or a copy made from its current
-        weights for ``inference_dtype="bfloat16"`` (cast) and ``compile_model`` (compiled).
-
-        The copy is rebuilt whenever a U-Net weight changes (an optimiser or EMA step,
-        ``load_state_dict``, ``.to()``): it is keyed on every tensor's storage and version counter.
-        """
-        dtype = getattr(torch, self.config.inference_dtype)  # validated: float32 or bfloat16
-        compile_unet = self.config.compile_model and not self._compile_failed
-        if dtype == torch.float32 and not compile_unet:
-            return model.unet
-        key = tuple((t.data_ptr(), t._version) for t in (*model.unet.parameters(), *model.unet.buffers()))
-        cached = self._inference_cache.get("unet")
-        if cached is None or cached[0] != key:
-            self._inference_cache.pop("unet", None)  # free the stale copy first
-            unet = _inference_copy(model.unet, dtype)
-            if compile_unet:
-                device, action_dim = next(model.unet.parameters()).device, self.config.action_feature.shape[0]
-                example = (
-                    torch.zeros(batch_size, self.config.horizon, action_dim, dtype=dtype, device=device),
-                    torch.zeros(batch_size, dtype=torch.long, device=device),
-                    torch.zeros(batch_size, model.global_cond_dim, dtype=dtype, device=device),
-                )
-                unet = _compile_for_inference(unet, example)
-                if unet is None:
-                    self._compile_failed = True
-                    return self._unet_for_inference(model, batch_size)
-            self._inference_cache["unet"] = (key, unet)
-        return self._inference_cache["unet"][1]
+        """The U-Net that samples a batch of ``batch_size`` (see :class:`~lerobot_attention_dp3.inference.InferenceUnets`)."""
+        return self._inference_unets.get(model.unet, model.sampling_timesteps(), batch_size, model.global_cond_dim)
 
     # `lerobot-rollout --use_torch_compile=true` sets `compile_model` and also wraps this method in
     # torch.compile. The compile that pays is the frozen U-Net's (see `_compile_for_inference`); tracing
@@ -667,11 +386,12 @@ class AttentionDP3Policy(PreTrainedPolicy):
             ema, live = list(self.ema_model.parameters()), list(self.model.parameters())
             torch._foreach_lerp_(ema, live, 1.0 - decay)
             self.ema_model.ema_updates.copy_(self.model.ema_updates)
-        self._inference_cache.clear()  # stale now: free it rather than wait for the next inference call
+        self._inference_unets.clear()  # stale now: free it rather than wait for the next inference call
 
     def _apply(self, fn, *args, **kwargs):
         # A device or dtype move makes the derived inference weights stale: free them.
-        getattr(self, "_inference_cache", {}).clear()
+        if hasattr(self, "_inference_unets"):
+            self._inference_unets.clear()
         return super()._apply(fn, *args, **kwargs)
 
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:

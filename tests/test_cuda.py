@@ -10,8 +10,9 @@ import torch
 
 from lerobot_attention_dp3 import AttentionDP3Config, AttentionDP3Policy, DP3Config, DP3Policy, geometry
 from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
-from lerobot_attention_dp3.modeling_attention_dp3 import FiLMEncoder
-from tests.test_modeling import ACTION_DIM, batch, config, inference_unet
+from lerobot_attention_dp3.inference import FiLMEncoder
+from tests.test_inference import inference_unet
+from tests.test_modeling import ACTION_DIM, batch, config
 from tests.test_processor import make_step, rollout_obs, run
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")

@@ -1,0 +1,132 @@
+"""Convolutions as matrix products, with pre-packed weights, for CPU inference.
+
+Private torch operators used here (checked with torch 2.7-2.11, the versions ``pyproject.toml``
+allows): ``torch.ops.mkl._mkl_reorder_linear_weight`` and ``torch.ops.mkl._mkl_linear`` (MKL's packed
+float32 GEMM, x86 wheels), ``torch.ops.mkldnn._reorder_linear_weight``,
+``torch.ops.mkldnn._linear_pointwise`` and ``torch.ops.mkldnn._is_mkldnn_bf16_supported`` (oneDNN's packed
+bfloat16 GEMM), and ``Tensor._version`` (to notice in-place weight updates). Each operator is looked up
+with ``hasattr`` when this module is imported; where one is missing (ARM, macOS, a torch that renamed
+it) :data:`PACKED_GEMMS` lacks that dtype and the layers fall back to ``nn.functional.linear``, which is
+the same product without the packed weight.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+
+def _mkl_packed_linear(rows: Tensor, packed: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    return torch.ops.mkl._mkl_linear(rows.contiguous(), packed, weight, bias, rows.shape[0])
+
+
+def _onednn_packed_linear(rows: Tensor, packed: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    return torch.ops.mkldnn._linear_pointwise(rows.contiguous(), packed, bias, "none", [], "")
+
+
+# Pre-packed GEMMs of this torch build, by dtype: ``(pack(weight, rows), product(rows, packed, weight,
+# bias))``. x86 wheels have MKL's (float32) and oneDNN's (bfloat16, where the CPU has bf16 support);
+# ARM and macOS builds have neither and use the plain product.
+PACKED_GEMMS = {}
+if torch.backends.mkl.is_available() and hasattr(torch.ops.mkl, "_mkl_reorder_linear_weight"):
+    PACKED_GEMMS[torch.float32] = (torch.ops.mkl._mkl_reorder_linear_weight, _mkl_packed_linear)
+if (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_reorder_linear_weight")
+        and getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)()):
+    PACKED_GEMMS[torch.bfloat16] = (torch.ops.mkldnn._reorder_linear_weight, _onednn_packed_linear)
+
+
+class GemmInference:
+    """Matrix product of the convolutions below, with a pre-packed weight for CPU inference.
+
+    At batch 1 the U-Net's products are ``(4..16, K) x (K, N)`` with weights of up to 84 MB: PyTorch's
+    ``addmm`` repacks the whole weight on every call and streams it at about 13 GB/s on this project's
+    CPU, while MKL's pre-packed GEMM (what ``torch.compile`` uses on CPU) reaches about 19-21 GB/s; for
+    bfloat16 weights oneDNN's pre-packed product streams about 12 % faster than the plain one. The packed
+    copy is built on the first inference call, rebuilt whenever the weight changes (an optimiser step,
+    ``load_state_dict``, ``.to()``) or the row count does, and is never saved or deep-copied. It costs
+    memory (about the weight's size again), so ``pack_weights=False`` turns it off. Weights under
+    ``PACK_MIN_WEIGHTS`` elements (4 MB in float32, the size of this CPU's L2) are left alone: the small
+    presets run from cache, where packing measured slower.
+    """
+
+    PACK_MIN_WEIGHTS = 2**20
+    pack_weights: bool = False
+    _packed: tuple[tuple, Tensor] | None = None
+
+    def _matmul(self, rows: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        """``rows (M, K) @ weight (N, K)^T + bias``: ``(M, N)``."""
+        gemm = PACKED_GEMMS.get(rows.dtype)
+        if not (self.pack_weights and gemm is not None and not torch.is_grad_enabled()
+                and weight.numel() >= self.PACK_MIN_WEIGHTS):
+            return nn.functional.linear(rows, weight, bias)
+        pack, product = gemm
+        key = (rows.shape[0], rows.dtype, self.weight.data_ptr(), self.weight._version)
+        if self._packed is None or self._packed[0] != key:
+            self._packed = None  # free the stale copy before packing a new one
+            self._packed = (key, pack(weight.contiguous(), rows.shape[0]))
+        return product(rows, self._packed[1], weight, bias)
+
+    def __getstate__(self):
+        state = super().__getstate__()
+        return {**state, "_packed": None}
+
+
+class MatmulConv1d(GemmInference, nn.Conv1d):
+    """``nn.Conv1d`` that runs as unfold + one matrix product on CPU (same parameters and state dict).
+
+    Written here because no library offers it: PyTorch's CPU ``conv1d`` has no fast bfloat16 path at
+    DP3's shapes (batch 1, 4-16 time steps, up to 2048 x 2048 x 5 kernels: 2.5 s per 10-step chunk of the
+    default U-Net on this project's CPU, against 0.45 s through the GEMM, which uses the CPU's bf16
+    matrix units), and a GEMM can use a pre-packed weight (see :class:`GemmInference`). Results match
+    ``nn.Conv1d``.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.device.type != "cpu" or self.groups != 1 or self.dilation != (1,) or self.padding_mode != "zeros":
+            return super().forward(x)
+        (k,), (stride,), (pad,) = self.kernel_size, self.stride, self.padding
+        columns = nn.functional.pad(x, (pad, pad)).unfold(2, k, stride)  # (B, C, L_out, k)
+        length = columns.shape[2]
+        columns = columns.permute(0, 2, 1, 3).reshape(x.shape[0] * length, -1)  # (B * L_out, C * k)
+        out = self._matmul(columns, self.weight.reshape(self.out_channels, -1), self.bias)
+        return out.reshape(x.shape[0], length, self.out_channels).transpose(1, 2)
+
+
+class MatmulConvTranspose1d(GemmInference, nn.ConvTranspose1d):
+    """``nn.ConvTranspose1d`` as one matrix product + ``fold`` on CPU (same parameters and state dict).
+
+    Written here for the same reason as :class:`MatmulConv1d`: PyTorch's CPU transposed convolution
+    (``slow_conv_transpose2d``) reads the U-Net's 1024 x 1024 x 4 up-sampling kernels at about 4 GB/s.
+    Every input step ``s`` contributes ``x[:, s] @ W`` (``C_out x k`` values) to output steps
+    ``s * stride - padding + 0..k-1``; ``fold`` sums those overlapping contributions.
+    """
+
+    def forward(self, x: Tensor, output_size: list[int] | None = None) -> Tensor:
+        if (x.device.type != "cpu" or output_size is not None or self.groups != 1 or self.dilation != (1,)
+                or self.padding_mode != "zeros"):
+            return super().forward(x, output_size)
+        (k,), (stride,), (pad,), (extra,) = self.kernel_size, self.stride, self.padding, self.output_padding
+        batch, _, length = x.shape
+        rows = x.transpose(1, 2).reshape(batch * length, self.in_channels)  # (B * L, C_in)
+        weight = self.weight.reshape(self.in_channels, self.out_channels * k).t()  # (C_out * k, C_in)
+        contributions = self._matmul(rows, weight, None).reshape(batch, length, -1).transpose(1, 2)
+        full = (length - 1) * stride + k
+        out = nn.functional.fold(contributions, (1, full + extra), (1, k), stride=(1, stride))  # (B, C_out, 1, .)
+        out = out[:, :, 0, pad : full + extra - pad]
+        return out + self.bias[:, None] if self.bias is not None else out
+
+
+def use_matmul_convs(module: nn.Module, pack_weights: bool) -> None:
+    """Run every ``nn.Conv1d`` / ``nn.ConvTranspose1d`` below ``module`` in its GEMM form, in place.
+
+    Each layer's class changes to its subclass above; its parameters (and so the state dict) stay the
+    same tensors, so a float32 inference copy made this way holds no second set of weights.
+    """
+    for layer in module.modules():
+        if type(layer) is nn.Conv1d:
+            layer.__class__ = MatmulConv1d
+        elif type(layer) is nn.ConvTranspose1d:
+            layer.__class__ = MatmulConvTranspose1d
+        else:
+            continue
+        layer.pack_weights = pack_weights

@@ -1,0 +1,345 @@
+"""The inference copy of the U-Net (lerobot_attention_dp3.inference): GEMM convolutions, packed weights,
+the FiLM schedule, bf16 and compiled copies, and the stock layers that train."""
+
+import os
+import shutil
+
+import pytest
+import torch
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalResidualBlock1d
+
+from lerobot_attention_dp3 import AttentionDP3Policy, DP3Config, DP3Policy
+from lerobot_attention_dp3.inference import (
+    PACKED_GEMMS,
+    FiLMEncoder,
+    FiLMScheduledUnet,
+    GemmInference,
+    MatmulConv1d,
+    MatmulConvTranspose1d,
+)
+
+from tests.test_modeling import ACTION_DIM, batch, config
+
+
+def inference_unet(policy, b=2):
+    """The U-Net ``policy`` samples a batch of ``b`` with (its inference copy where one is configured)."""
+    return policy._unet_for_inference(policy.model, b)
+
+
+def test_training_unet_is_lerobots_and_sampling_uses_the_kernels_on_a_copy():
+    policy = DP3Policy(config(DP3Config)).eval()
+    trained = policy.model.unet
+    convs = [m for m in trained.modules() if isinstance(m, (torch.nn.Conv1d, torch.nn.ConvTranspose1d))]
+    assert convs and all(type(m) in (torch.nn.Conv1d, torch.nn.ConvTranspose1d) for m in convs)
+    assert not any(isinstance(m, FiLMEncoder) for m in trained.modules())
+    fast = inference_unet(policy)
+    assert isinstance(fast, FiLMScheduledUnet) and fast.unet is not trained
+    assert {type(m) for m in fast.modules() if isinstance(m, torch.nn.Conv1d)} == {MatmulConv1d}
+    assert {type(m) for m in fast.modules() if isinstance(m, torch.nn.ConvTranspose1d)} == {MatmulConvTranspose1d}
+    # float32: the copy shares the weights (no second copy), and its state dict keys are the U-Net's.
+    assert all(p is q for p, q in zip(fast.unet.parameters(), trained.parameters(), strict=True))
+    assert list(fast.unet.state_dict()) == list(trained.state_dict())
+    assert inference_unet(policy) is fast  # cached
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_fast_inference_off_gives_the_same_actions(dtype):
+    torch.manual_seed(0)
+    fast = AttentionDP3Policy(config(inference_dtype=dtype)).eval()
+    stock = AttentionDP3Policy(config(inference_dtype=dtype, fast_inference=False)).eval()
+    stock.load_state_dict(fast.state_dict())
+    if dtype == "float32":
+        assert inference_unet(stock) is stock.model.unet
+    assert not any(isinstance(m, (GemmInference, FiLMEncoder)) for m in inference_unet(stock).modules())
+    noise = torch.randn(2, 16, ACTION_DIM)
+    a, b = fast.predict_action_chunk(batch(), noise=noise), stock.predict_action_chunk(batch(), noise=noise)
+    assert torch.allclose(a, b, atol=1e-5 if dtype == "float32" else 0.05)
+
+
+def test_copy_follows_training_updates():
+    torch.manual_seed(0)
+    policy = DP3Policy(config(DP3Config)).eval()
+    noise = torch.randn(2, 16, ACTION_DIM)
+    before = policy.predict_action_chunk(batch(), noise=noise)
+    with torch.no_grad():
+        for p in policy.model.unet.parameters():
+            p.mul_(0.5)
+    after = policy.predict_action_chunk(batch(), noise=noise)
+    stock = DP3Policy(config(DP3Config, fast_inference=False)).eval()
+    stock.load_state_dict(policy.state_dict())
+    assert not torch.allclose(before, after)
+    assert torch.allclose(after, stock.predict_action_chunk(batch(), noise=noise), atol=1e-5)
+
+
+def test_bf16_inference_is_close_to_fp32():
+    torch.manual_seed(0)
+    policy = AttentionDP3Policy(config()).eval()
+    bf16 = AttentionDP3Policy(config(inference_dtype="bfloat16")).eval()
+    bf16.load_state_dict(policy.state_dict())
+    noise = torch.randn(2, 16, ACTION_DIM)
+    a, b = policy.predict_action_chunk(batch(), noise=noise), bf16.predict_action_chunk(batch(), noise=noise)
+    assert b.dtype == torch.float32 and torch.isfinite(b).all()
+    assert (a - b).abs().max() < 0.05
+
+
+
+
+@pytest.mark.parametrize("cin, cout, kernel, stride, padding", [(6, 16, 5, 1, 2), (16, 16, 3, 2, 1), (32, 6, 1, 1, 0)])
+def test_matmul_conv_equals_torch_conv(cin, cout, kernel, stride, padding):
+    conv = torch.nn.Conv1d(cin, cout, kernel, stride, padding)
+    fast = MatmulConv1d(cin, cout, kernel, stride, padding)
+    fast.load_state_dict(conv.state_dict())
+    for length in (16, 8, 4):
+        x = torch.randn(3, cin, length, requires_grad=True)
+        assert torch.allclose(fast(x), conv(x), atol=1e-5)
+        grad_fast = torch.autograd.grad(fast(x).sum(), x)[0]
+        assert torch.allclose(grad_fast, torch.autograd.grad(conv(x).sum(), x)[0], atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "cin, cout, kernel, stride, padding, output_padding",
+    [(16, 16, 4, 2, 1, 0), (6, 10, 3, 1, 1, 0), (8, 4, 4, 2, 1, 1), (5, 7, 5, 3, 0, 0)],
+)
+def test_matmul_conv_transpose_equals_torch(cin, cout, kernel, stride, padding, output_padding):
+    conv = torch.nn.ConvTranspose1d(cin, cout, kernel, stride, padding, output_padding)
+    fast = MatmulConvTranspose1d(cin, cout, kernel, stride, padding, output_padding)
+    fast.load_state_dict(conv.state_dict())
+    for length in (8, 4, 1):
+        x = torch.randn(2, cin, length, requires_grad=True)
+        assert fast(x).shape == conv(x).shape
+        assert torch.allclose(fast(x), conv(x), atol=1e-5)
+        grad_fast = torch.autograd.grad(fast(x).sum(), x)[0]
+        assert torch.allclose(grad_fast, torch.autograd.grad(conv(x).sum(), x)[0], atol=1e-5)
+
+
+def packed_dtypes():
+    return [pytest.param(d, marks=pytest.mark.skipif(d not in PACKED_GEMMS, reason=f"no packed {d} GEMM here"))
+            for d in (torch.float32, torch.bfloat16)]
+
+
+@pytest.mark.parametrize("dtype", packed_dtypes())
+def test_packed_weights_follow_weight_updates_and_stay_out_of_copies(dtype):
+    import copy
+
+    conv = torch.nn.Conv1d(32, 64, 5, 1, 2).to(dtype)
+    fast = MatmulConv1d(32, 64, 5, 1, 2).to(dtype)
+    fast.load_state_dict(conv.state_dict())
+    fast.pack_weights = True
+    fast.PACK_MIN_WEIGHTS = 0  # this test's weight is small; the policy packs only large ones
+    tol = {"atol": 1e-4} if dtype == torch.float32 else {"atol": 0.1, "rtol": 0.02}
+    first_tol = {"atol": 1e-5} if dtype == torch.float32 else tol
+    x = torch.randn(1, 32, 16).to(dtype)
+    with torch.no_grad():
+        reference = torch.nn.functional.conv1d(x.float(), conv.weight.float(), conv.bias.float(), padding=2)
+        assert torch.allclose(fast(x).float(), reference, **first_tol)
+        assert fast._packed is not None
+        packed = fast._packed[1]
+        assert torch.equal(fast(x), fast(x)) and fast._packed[1] is packed  # reused
+        # An optimiser-style in-place update and a state-dict load both invalidate the packed copy.
+        fast.weight.mul_(-2.0)
+        assert torch.allclose(fast(x).float(), -2 * reference + 3 * conv.bias.float()[:, None], **tol)
+        conv.weight.normal_()
+        fast.load_state_dict(conv.state_dict())
+        assert torch.allclose(fast(x).float(), conv(x).float(), **tol)
+        # Another row count repacks rather than multiplying with the wrong layout.
+        x3 = torch.randn(3, 32, 8).to(dtype)
+        assert torch.allclose(fast(x3).float(), conv(x3).float(), **tol)
+    assert set(fast.state_dict()) == {"weight", "bias"}
+    assert copy.deepcopy(fast)._packed is None and fast._packed is not None
+    # Training (gradients on) never uses the packed copy.
+    x.requires_grad_(True)
+    torch.autograd.grad(fast(x).sum(), x)
+
+
+@pytest.mark.parametrize("dtype", packed_dtypes())
+def test_packed_and_unpacked_policies_give_the_same_actions(dtype, monkeypatch):
+    monkeypatch.setattr(GemmInference, "PACK_MIN_WEIGHTS", 0)  # pack the tiny preset's layers too
+    name = "float32" if dtype == torch.float32 else "bfloat16"
+    torch.manual_seed(0)
+    packed = DP3Policy(config(DP3Config, inference_dtype=name)).eval()
+    plain = DP3Policy(config(DP3Config, inference_dtype=name, cpu_packed_weights=False)).eval()
+    plain.load_state_dict(packed.state_dict())
+    noise = torch.randn(2, 16, ACTION_DIM)
+    a = packed.predict_action_chunk(batch(), noise=noise)
+    b = plain.predict_action_chunk(batch(), noise=noise)
+
+    def layers(policy):
+        return [m for m in inference_unet(policy).modules() if isinstance(m, GemmInference)]
+
+    assert all(m._packed is not None and m._packed[0][1] == dtype for m in layers(packed))
+    assert not any(m._packed is not None for m in layers(plain))
+    assert torch.allclose(a, b, atol=1e-4 if dtype == torch.float32 else 0.02)
+
+
+def test_bf16_unet_holds_no_float32_weights():
+    policy = AttentionDP3Policy(config(inference_dtype="bfloat16")).eval()
+    unet = inference_unet(policy)
+    assert {p.dtype for p in unet.parameters()} == {torch.bfloat16}
+    assert not any(p.requires_grad for p in unet.parameters())
+    assert {p.dtype for p in policy.model.unet.parameters()} == {torch.float32}
+    assert all(p.data_ptr() != q.data_ptr() for p, q in zip(unet.parameters(), policy.model.unet.parameters()))
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_film_encoders_run_once_per_chunk_and_match_step_by_step_sampling(dtype):
+    torch.manual_seed(0)
+    policy = DP3Policy(config(DP3Config, inference_dtype=dtype)).eval()
+    unet = inference_unet(policy)
+    encoders = [m for m in unet.modules() if isinstance(m, FiLMEncoder)]
+    blocks = [m for m in unet.modules() if isinstance(m, DiffusionConditionalResidualBlock1d)]
+    assert encoders and len(encoders) == len(blocks)
+    calls = []
+    for encoder in encoders:
+        encoder[1].register_forward_hook(lambda module, args, out: calls.append(args[0].shape[0]))
+    noise = torch.randn(2, 16, ACTION_DIM)
+    scheduled = policy.predict_action_chunk(batch(), noise=noise)
+    # One product per encoder for the whole chunk, over the 10 DDIM steps x batch 2 rows.
+    assert calls == [10 * 2] * len(encoders)
+    assert all(e.schedule is None and e._rows is None for e in encoders)  # released after the run
+    calls.clear()
+    # The same copy called step by step (the wrapped U-Net, no schedule) gives the same chunk.
+    global_cond = policy.model._prepare_global_conditioning(batch())
+    stepwise = policy.model.conditional_sample(2, global_cond, noise=noise, unet=unet.unet)
+    start = policy.config.n_obs_steps - 1
+    assert calls == [2] * len(encoders) * 10
+    assert torch.allclose(scheduled, stepwise[:, start : start + 8].float(), atol=1e-5 if dtype == "float32" else 1e-2)
+    # Two runs on one global_cond tensor each get their own schedule.
+    calls.clear()
+    with torch.no_grad():
+        first = policy.model.conditional_sample(2, global_cond, noise=noise, unet=unet)
+        second = policy.model.conditional_sample(2, global_cond, noise=noise, unet=unet)
+    assert calls == [10 * 2] * len(encoders) * 2 and torch.equal(first, second)
+
+
+def test_film_schedule_falls_back_when_the_unet_is_called_in_another_order(caplog):
+    torch.manual_seed(0)
+    policy = DP3Policy(config(DP3Config)).eval()
+    unet = inference_unet(policy)
+    global_cond = torch.randn(1, policy.model.global_cond_dim)
+    x = torch.randn(1, 16, ACTION_DIM)
+    with torch.no_grad():
+        expected = unet.unet(x, torch.tensor([7]), global_cond=global_cond)
+        got = unet(x, torch.tensor([7]), global_cond=global_cond)  # the run's first timestep is not 7
+    assert unet.timesteps[0] != 7
+    assert torch.equal(expected, got)
+    assert "computing it per step" in caplog.text
+
+
+def test_bf16_copy_follows_load_state_dict():
+    torch.manual_seed(0)
+    policy = DP3Policy(config(DP3Config, inference_dtype="bfloat16")).eval()
+    other = DP3Policy(config(DP3Config, inference_dtype="bfloat16")).eval()
+    noise = torch.randn(2, 16, ACTION_DIM)
+    before = policy.predict_action_chunk(batch(), noise=noise)
+    policy.load_state_dict(other.state_dict())
+    after = policy.predict_action_chunk(batch(), noise=noise)
+    assert not torch.allclose(before, after)
+    assert torch.equal(after, other.predict_action_chunk(batch(), noise=noise))
+
+
+# What inductor compiles its CPU kernels with (its own search: $CXX, else g++).
+needs_cpp_compiler = pytest.mark.skipif(
+    shutil.which(os.environ.get("CXX", "g++")) is None, reason="torch.compile on CPU needs a C++ compiler"
+)
+
+
+def counting_compile(monkeypatch):
+    """Wrap ``torch.compile`` so a test can count the compiles; returns the list of compiled functions."""
+    compiled, real = [], torch.compile
+
+    def compile_and_count(fn, **kwargs):
+        compiled.append(fn)
+        return real(fn, **kwargs)
+
+    monkeypatch.setattr(torch, "compile", compile_and_count)
+    return compiled
+
+
+@needs_cpp_compiler
+def test_compiled_fp32_inference_matches_eager(monkeypatch):
+    compiles = counting_compile(monkeypatch)
+    torch.manual_seed(0)
+    eager = AttentionDP3Policy(config()).eval()
+    compiled = AttentionDP3Policy(config(compile_model=True)).eval()
+    compiled.load_state_dict(eager.state_dict())
+    noise = torch.randn(2, 16, ACTION_DIM)
+    expected = eager.predict_action_chunk(batch(), noise=noise)
+    assert torch.allclose(compiled.predict_action_chunk(batch(), noise=noise), expected, atol=1e-4)
+    assert torch.allclose(compiled.predict_action_chunk(batch(), noise=noise), expected, atol=1e-4)
+    assert len(compiles) == 1  # compiled once, reused by the second chunk
+    # The compiled copy shares the float32 weights and computes its own FiLM rows and packed GEMMs.
+    unet = compiles[0].__self__
+    assert unet is inference_unet(compiled) and unet is not compiled.model.unet
+    assert all(p is q for p, q in zip(unet.parameters(), compiled.model.unet.parameters(), strict=True))
+    assert not any(isinstance(m, FiLMEncoder) for m in unet.modules())
+    # Frozen weights: inductor packed them itself (the tiny preset's weights are too small for eager
+    # packing), and the process-wide inductor setting is left as it was.
+    if torch.float32 in PACKED_GEMMS:
+        with torch.profiler.profile() as trace:
+            compiled.predict_action_chunk(batch(), noise=noise)
+        assert "mkl::_mkl_linear" in {event.key for event in trace.key_averages()}
+    assert torch._inductor.config.freezing is False
+
+
+@needs_cpp_compiler
+def test_compiled_bf16_inference_is_close_to_eager_and_follows_new_weights(monkeypatch):
+    compiles = counting_compile(monkeypatch)
+    torch.manual_seed(0)
+    eager = DP3Policy(config(DP3Config, inference_dtype="bfloat16")).eval()
+    other = DP3Policy(config(DP3Config, inference_dtype="bfloat16")).eval()
+    compiled = DP3Policy(config(DP3Config, inference_dtype="bfloat16", compile_model=True)).eval()
+    compiled.load_state_dict(eager.state_dict())
+    noise = torch.randn(2, 16, ACTION_DIM)
+    before = compiled.predict_action_chunk(batch(), noise=noise)
+    if torch.bfloat16 in PACKED_GEMMS:  # frozen: inductor packed the bf16 weights itself
+        with torch.profiler.profile() as trace:
+            compiled.predict_action_chunk(batch(), noise=noise)
+        assert "mkldnn::_linear_pointwise" in {event.key for event in trace.key_averages()}
+    assert before.dtype == torch.float32
+    # bf16 rounding differs between the compiled and the eager graph.
+    assert torch.allclose(before, eager.predict_action_chunk(batch(), noise=noise), atol=0.05)
+    # Frozen weights are constants of the compiled graph: new weights must give a new compile.
+    compiled.load_state_dict(other.state_dict())
+    after = compiled.predict_action_chunk(batch(), noise=noise)
+    assert len(compiles) == 2
+    assert not torch.allclose(before, after, atol=0.05)
+    assert torch.allclose(after, other.predict_action_chunk(batch(), noise=noise), atol=0.05)
+
+
+def test_compile_failure_warns_and_runs_eagerly(monkeypatch, caplog):
+    def broken_compile(fn, **kwargs):
+        def fail(*args, **kw):
+            raise RuntimeError("no C++ compiler found")
+
+        return fail
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    torch.manual_seed(0)
+    eager = DP3Policy(config(DP3Config)).eval()
+    policy = DP3Policy(config(DP3Config, compile_model=True)).eval()
+    policy.load_state_dict(eager.state_dict())
+    noise = torch.randn(2, 16, ACTION_DIM)
+    got = policy.predict_action_chunk(batch(), noise=noise)
+    assert "torch.compile failed (RuntimeError: no C++ compiler found)" in caplog.text
+    assert "compile_model=false" in caplog.text
+    assert torch.equal(got, eager.predict_action_chunk(batch(), noise=noise))
+    assert isinstance(inference_unet(policy), FiLMScheduledUnet)  # no retry: the eager copy from now on
+    assert policy._inference_unets.compile_failed
+
+
+def test_lerobot_rollout_compile_wrapper_leaves_the_policy_method_eager():
+    # `lerobot-rollout --use_torch_compile=true` wraps predict_action_chunk in torch.compile (LeRobot's
+    # rollout/context.py); the method opts out, so the only compile is compile_model's U-Net.
+    graphs = []
+
+    def recording_backend(graph_module, example_inputs):
+        graphs.append(graph_module)
+        return graph_module.forward
+
+    torch.manual_seed(0)
+    policy = DP3Policy(config(DP3Config)).eval()
+    noise = torch.randn(2, 16, ACTION_DIM)
+    expected = policy.predict_action_chunk(batch(), noise=noise)
+    policy.predict_action_chunk = torch.compile(policy.predict_action_chunk, backend=recording_backend)
+    assert torch.equal(policy.predict_action_chunk(batch(), noise=noise), expected)
+    assert graphs == []

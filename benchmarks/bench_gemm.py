@@ -63,9 +63,9 @@ def main() -> None:
     gemms = [e for e in events if e.key in GEMM_OPS]
     profiled_ms = sum(e.self_cpu_time_total for e in trace.key_averages()) / 1e3
     gemm_ms = sum(e.self_cpu_time_total for e in gemms) / 1e3
-    print(f"one chunk under torch.profiler: {sum(e.count for e in events)} PyTorch calls (views and allocations "
-          f"included), {sum(e.count for e in gemms)} of them matrix products; {gemm_ms:.0f} ms of the "
-          f"{profiled_ms:.0f} ms profiled are in the matrix products")
+    print(f"one chunk under torch.profiler: {sum(e.count for e in events)} PyTorch calls "
+          f"(views and allocations included), {sum(e.count for e in gemms)} of them matrix products; "
+          f"{gemm_ms:.0f} ms of the {profiled_ms:.0f} ms profiled are in the matrix products")
     print(f"read bandwidth {read_bandwidth_gbs():.1f} GB/s (torch reduction over 1 GB)")
     print(f"(run at {time.strftime('%Y-%m-%d %H:%M')})")
 
@@ -107,7 +107,8 @@ def replay(policy: DP3Policy, obs: dict, noise: torch.Tensor, repeats: int) -> N
         total_s += seconds[key]
         total_bytes += nbytes
         print(f"  rows ({m:2d}, {k:5d}) x weight ({n:4d}, {k:5d}) x{count[key]}: "
-              f"{seconds[key] * 1e3:6.2f} ms, {nbytes / 1e6:5.0f} MB, {nbytes / seconds[key] / 1e9:5.1f} GB/s")
+              f"{seconds[key] * 1e3:6.2f} ms, {nbytes / 1e6:5.0f} MB, "
+              f"{nbytes / seconds[key] / 1e9:5.1f} GB/s")
     steps = policy.config.num_inference_steps
     print(f"step: {total_s * 1e3:.1f} ms for {total_bytes / 1e9:.3f} GB of weights "
           f"({total_bytes / total_s / 1e9:.1f} GB/s); x{steps} steps = {total_s * steps:.3f} s per chunk")

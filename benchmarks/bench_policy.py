@@ -55,7 +55,9 @@ def measure(policy_type: str, preset: str, variant: str, device: str, repeats: i
 
     from lerobot_attention_dp3 import AttentionDP3Config, AttentionDP3Policy, DP3Config, DP3Policy
 
-    cfg_cls, policy_cls = (DP3Config, DP3Policy) if policy_type == "dp3" else (AttentionDP3Config, AttentionDP3Policy)
+    cfg_cls, policy_cls = (
+        (DP3Config, DP3Policy) if policy_type == "dp3" else (AttentionDP3Config, AttentionDP3Policy)
+    )
     torch.manual_seed(0)
     policy = policy_cls(config(
         cfg_cls, unet_preset=preset, inference_dtype=variant.split("-")[0], num_points=1024, device=device,
@@ -84,12 +86,15 @@ def measure(policy_type: str, preset: str, variant: str, device: str, repeats: i
     return {
         "policy": policy_type, "preset": preset, "dtype": variant, "device": device, "first_s": first,
         "params_m": sum(p.numel() for p in policy.model.parameters()) / 1e6,
-        "latency_s": statistics.median(times), "fastest_s": min(times), "peak_mb": peak, "chunk": chunk.tolist(), "action": action.tolist(),
+        "latency_s": statistics.median(times), "fastest_s": min(times), "peak_mb": peak,
+        "chunk": chunk.tolist(), "action": action.tolist(),
     }
 
 
 def run_subprocess(args: list[str]) -> dict:
-    out = subprocess.run([sys.executable, __file__, "--child", *args], capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, __file__, "--child", *args], capture_output=True, text=True, check=True
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -117,7 +122,9 @@ def main() -> None:
         for _ in range(args.rounds):
             for policy_type in ("dp3", "attention_dp3"):
                 for variant in variants:
-                    r = run_subprocess([policy_type, preset, variant, args.device, "--repeats", str(args.repeats)])
+                    r = run_subprocess(
+                        [policy_type, preset, variant, args.device, "--repeats", str(args.repeats)]
+                    )
                     rounds.setdefault((policy_type, variant), []).append(r)
         runs = {}
         for key, results in rounds.items():
@@ -128,39 +135,49 @@ def main() -> None:
             r["first_s"] = statistics.median(x["first_s"] for x in results)
             runs[key] = r
             compiled = f"  first call (compiles) {r['first_s']:.1f} s" if key[1].endswith("-compiled") else ""
-            print(f"{preset:6s} {key[0]:14s} {key[1]:17s} {r['params_m']:8.2f} M params  chunk {r['latency_s']:.3f} s "
-                  f"(runs {', '.join(f'{x['latency_s']:.3f}' for x in results)}; fastest {r['fastest_s']:.3f})  "
+            print(f"{preset:6s} {key[0]:14s} {key[1]:17s} {r['params_m']:8.2f} M params  "
+                  f"chunk {r['latency_s']:.3f} s "
+                  f"(runs {', '.join(f'{x['latency_s']:.3f}' for x in results)}; "
+                  f"fastest {r['fastest_s']:.3f})  "
                   f"{mem} {r['peak_mb']:.0f}{compiled}")
         base, attn = runs["dp3", "float32"], runs["attention_dp3", "float32"]
-        print(f"{preset}: attention branch {(attn['latency_s'] / base['latency_s'] - 1) * 100:+.1f} % latency "
+        print(f"{preset}: attention branch "
+              f"{(attn['latency_s'] / base['latency_s'] - 1) * 100:+.1f} % latency "
               f"({(attn['fastest_s'] / base['fastest_s'] - 1) * 100:+.1f} % fastest chunk), "
-              f"{attn['peak_mb'] - base['peak_mb']:+.0f} MB peak memory, +{attn['params_m'] - base['params_m']:.2f} M params")
+              f"{attn['peak_mb'] - base['peak_mb']:+.0f} MB peak memory, "
+              f"+{attn['params_m'] - base['params_m']:.2f} M params")
         for policy_type in ("dp3", "attention_dp3"):
             fp32, bf16 = runs[policy_type, "float32"], runs[policy_type, "bfloat16"]
             diff = np.abs(np.array(fp32["chunk"]) - np.array(bf16["chunk"]))
             print(f"{preset}: {policy_type} bf16 {bf16['latency_s']:.3f} s vs fp32 {fp32['latency_s']:.3f} s "
-                  f"({fp32['latency_s'] / bf16['latency_s']:.2f}x); normalised action difference max {diff.max():.4f}, "
+                  f"({fp32['latency_s'] / bf16['latency_s']:.2f}x); "
+                  f"normalised action difference max {diff.max():.4f}, "
                   f"mean {diff.mean():.4f}")
         for policy_type in ("dp3", "attention_dp3") if args.compile else ():
             fp32 = runs[policy_type, "float32"]
             for variant in ("float32-compiled", "bfloat16-compiled"):
                 r = runs[policy_type, variant]
                 diff = np.abs(np.array(fp32["chunk"]) - np.array(r["chunk"]))
-                print(f"{preset}: {policy_type} {variant} {r['latency_s']:.3f} s vs eager fp32 {fp32['latency_s']:.3f} s "
-                      f"({fp32['latency_s'] / r['latency_s']:.2f}x; fastest {fp32['fastest_s'] / r['fastest_s']:.2f}x); "
+                print(f"{preset}: {policy_type} {variant} {r['latency_s']:.3f} s "
+                      f"vs eager fp32 {fp32['latency_s']:.3f} s "
+                      f"({fp32['latency_s'] / r['latency_s']:.2f}x; "
+                      f"fastest {fp32['fastest_s'] / r['fastest_s']:.2f}x); "
                       f"action difference max {diff.max():.4f}")
         if args.device == "cpu":
             for policy_type in ("dp3", "attention_dp3"):
                 packed, single = runs[policy_type, "float32"], runs[policy_type, "float32-single"]
-                print(f"{preset}: {policy_type} fp32 packed weights {packed['latency_s']:.3f} s vs single copy "
+                print(f"{preset}: {policy_type} fp32 packed weights {packed['latency_s']:.3f} s "
+                      "vs single copy "
                       f"{single['latency_s']:.3f} s ({single['latency_s'] / packed['latency_s']:.2f}x), "
                       f"{packed['peak_mb'] - single['peak_mb']:+.0f} MB peak memory")
         if preset == "dp3" and args.device == "cpu":
             gbs = read_bandwidth_gbs()
             weights_gb = base["params_m"] * 1e6 * 4 / 1e9
             floor = weights_gb / gbs * 10
-            print(f"read bandwidth {gbs:.1f} GB/s; fp32 weights {weights_gb:.2f} GB -> floor {floor:.3f} s per 10-step chunk")
-    print(f"(run at {time.strftime('%Y-%m-%d %H:%M')}, max RSS of this parent {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024} MB)")
+            print(f"read bandwidth {gbs:.1f} GB/s; fp32 weights {weights_gb:.2f} GB "
+                  f"-> floor {floor:.3f} s per 10-step chunk")
+    print(f"(run at {time.strftime('%Y-%m-%d %H:%M')}, "
+          f"max RSS of this parent {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024} MB)")
 
 
 if __name__ == "__main__":

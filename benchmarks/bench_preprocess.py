@@ -21,7 +21,7 @@ import torch
 from lerobot.processor import TransitionKey
 
 from lerobot_attention_dp3.processor_attention_dp3 import AttentionDP3ObservationProcessorStep
-from lerobot_attention_dp3.synthetic import Scene, make_calibration, render
+from lerobot_attention_dp3.tools.synthetic import Scene, make_calibration, render
 
 BOX_MIN, BOX_MAX = [0.0, -0.3, -0.01], [0.45, 0.3, 0.3]
 
@@ -75,7 +75,8 @@ def main() -> None:
     args = parser.parse_args()
     calib = make_calibration(640, 480)
     # Depth at 640x480 too, as a RealSense streams it.
-    calib = type(calib)(calib.camera, calib.color, type(calib.color)(640, 480, calib.color.K, calib.color.dist),
+    calib = type(calib)(calib.camera, calib.color,
+                        type(calib.color)(640, 480, calib.color.K, calib.color.dist),
                         calib.depth_unit_m, calib.T_color_depth, calib.T_base_color)
     scene = Scene.sample(np.random.default_rng(0), num_distractors=5)
     frame = render(scene, calib)
@@ -84,11 +85,16 @@ def main() -> None:
         num_points=args.num_points, cache_frames=0,
     )
     device = torch.device(args.device)
-    depth = torch.from_numpy(frame["depth"].astype(np.int32)).to(torch.uint16).permute(2, 0, 1)[None].to(device)
+    depth = (
+        torch.from_numpy(frame["depth"].astype(np.int32)).to(torch.uint16).permute(2, 0, 1)[None].to(device)
+    )
     mask = torch.from_numpy(frame["mask"]).permute(2, 0, 1)[None].to(device)
 
     def ours():
-        out = step({TransitionKey.OBSERVATION: {step.depth_key: depth, step.mask_key: mask}, TransitionKey.ACTION: None})
+        out = step({
+            TransitionKey.OBSERVATION: {step.depth_key: depth, step.mask_key: mask},
+            TransitionKey.ACTION: None,
+        })
         if device.type == "cuda":
             torch.cuda.synchronize()
         return out[TransitionKey.OBSERVATION]
@@ -98,16 +104,23 @@ def main() -> None:
     depth_np = frame["depth"][..., 0]
     t_numpy, ref_numpy = timed(lambda: straightforward(depth_np, calib, args.num_points, numpy_fps), 3)
     t_vanilla, _ = timed(
-        lambda: straightforward(depth_np, calib, args.num_points, lambda p, n: fpsample.fps_sampling(p, n, start_idx=0)), 3
+        lambda: straightforward(
+            depth_np, calib, args.num_points, lambda p, n: fpsample.fps_sampling(p, n, start_idx=0)
+        ),
+        3,
     )
     all_cropped = _all_cropped(depth_np, calib)
     ours_points = out["observation.point_cloud"][0].cpu().numpy().astype(np.float64)
-    print(f"device: {args.device}; 640x480 depth, {len(all_cropped)} points in the crop box -> {args.num_points}")
+    print(f"device: {args.device}; 640x480 depth, {len(all_cropped)} points in the crop box "
+          f"-> {args.num_points}")
     print(f"ours (backproject+crop+thin to {step.max_fps_input_points}+exact FPS+projection+fields): "
           f"{t_ours * 1e3:.1f} ms median of {args.repeats}")
-    print(f"straightforward, numpy FPS over every cropped point:   {t_numpy * 1e3:.1f} ms ({t_numpy / t_ours:.1f}x ours)")
-    print(f"straightforward, fpsample vanilla FPS (compiled):      {t_vanilla * 1e3:.1f} ms ({t_vanilla / t_ours:.1f}x ours)")
-    print(f"coverage (max distance from a cropped point to the sample): ours {coverage_mm(all_cropped, ours_points):.1f} mm, "
+    print(f"straightforward, numpy FPS over every cropped point:   {t_numpy * 1e3:.1f} ms "
+          f"({t_numpy / t_ours:.1f}x ours)")
+    print(f"straightforward, fpsample vanilla FPS (compiled):      {t_vanilla * 1e3:.1f} ms "
+          f"({t_vanilla / t_ours:.1f}x ours)")
+    print(f"coverage (max distance from a cropped point to the sample): "
+          f"ours {coverage_mm(all_cropped, ours_points):.1f} mm, "
           f"exact FPS over every point {coverage_mm(all_cropped, ref_numpy):.1f} mm")
 
 

@@ -15,13 +15,18 @@ full resolution), not the real models' cost.
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from lerobot_attention_dp3.segmentation import GroundedSam2Segmenter, HsvSegmenter, save_tiny_grounded_sam2
+from lerobot_attention_dp3.perception.segmentation import GroundedSam2Segmenter, HsvSegmenter
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tests.tiny_segmenters import save_tiny_grounded_sam2  # the tests' tiny models
 
 
 def frames(batch: int, height: int, width: int) -> np.ndarray:

@@ -46,12 +46,16 @@ def use_backport(on: bool) -> None:
 def run(cfg_cls, repo_id: str, root: Path, preset: str, steps: int, batch_size: int, workers: int,
         device: str) -> dict:
     cfg = cfg_cls(
-        calibration_file=str(root / "calibration.json"), **BOX, unet_preset=preset, num_points=512, device=device,
-        rollout_safety=False,
+        calibration_file=str(root / "calibration.json"), **BOX, unet_preset=preset, num_points=512,
+        device=device, rollout_safety=False,
     )
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
     meta = LeRobotDatasetMetadata(repo_id, root=root)
-    delta = {k: [i / meta.fps for i in cfg.observation_delta_indices] for k in meta.features if k.startswith("observation.")}
+    delta = {
+        k: [i / meta.fps for i in cfg.observation_delta_indices]
+        for k in meta.features
+        if k.startswith("observation.")
+    }
     delta["action"] = [i / meta.fps for i in cfg.action_delta_indices]
     dataset = LeRobotDataset(repo_id, root=root, delta_timestamps=delta)
     policy = make_policy(cfg, ds_meta=dataset.meta)
@@ -112,7 +116,8 @@ def main() -> None:
         for video in sorted({p == "video" for p in args.paths}):
             roots[video] = Path(tmp) / ("video" if video else "image")
             record_dataset(RecordConfig(root=roots[video], repo_id=REPO_ID, num_episodes=args.episodes,
-                                        camera=RGBDCameraConfig(width=320, height=240), video=video), progress=False)
+                                        camera=RGBDCameraConfig(width=320, height=240), video=video),
+                           progress=False)
         print(f"simulated dataset: {args.episodes} episodes, RGB-D 320x240; batch {args.batch_size}, preset "
               f"{args.preset}, 512 points, {args.workers} workers, device {args.device}, "
               f"{torch.get_num_threads()} threads")
@@ -122,8 +127,10 @@ def main() -> None:
                 r = run(cfg_cls, REPO_ID, roots[path == "video"], args.preset, args.steps, args.batch_size,
                         args.workers, args.device)
                 print(f"{cfg_cls.__name__[:-6]:12s} {path:8s}: {r['steps_per_s']:.2f} steps/s "
-                      f"(data {r['data_ms']:.0f} ms, preprocess {r['preprocess_ms']:.0f} ms, update {r['update_ms']:.0f} ms; "
-                      f"data loading {r['data_share'] * 100:.0f} %, preprocessing {r['preprocess_share'] * 100:.0f} % "
+                      f"(data {r['data_ms']:.0f} ms, preprocess {r['preprocess_ms']:.0f} ms, "
+                      f"update {r['update_ms']:.0f} ms; "
+                      f"data loading {r['data_share'] * 100:.0f} %, "
+                      f"preprocessing {r['preprocess_share'] * 100:.0f} % "
                       "of a step)", flush=True)
     print(f"(run at {time.strftime('%Y-%m-%d %H:%M')})")
 

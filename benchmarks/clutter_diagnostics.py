@@ -19,8 +19,8 @@ import numpy as np
 from lerobot.processor import TransitionKey
 
 from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS
+from lerobot_attention_dp3.perception.segmentation import HsvSegmenter
 from lerobot_attention_dp3.processor_attention_dp3 import AttentionDP3ObservationProcessorStep
-from lerobot_attention_dp3.segmentation import HsvSegmenter
 from lerobot_attention_dp3.sim.benchmark import HSV_TARGET, WORKSPACE_MAX, WORKSPACE_MIN
 from lerobot_attention_dp3.sim.env import SO101ClutterPickEnv
 from lerobot_attention_dp3.sim.evaluate import evaluation_seeds, policy_observation
@@ -30,7 +30,9 @@ def lifted_target_points(step: AttentionDP3ObservationProcessorStep, frame: dict
     """Number of sampled points whose targetness is 1 for one rendered frame, handed over as the
     evaluation hands it to a policy."""
     observation = policy_observation(frame)
-    out = step({TransitionKey.OBSERVATION: observation, TransitionKey.ACTION: None})[TransitionKey.OBSERVATION]
+    out = step({TransitionKey.OBSERVATION: observation, TransitionKey.ACTION: None})[
+        TransitionKey.OBSERVATION
+    ]
     return int((out[OBS_ATTENTION_FIELDS][0, :, 0] > 0.5).sum())
 
 
@@ -53,7 +55,8 @@ def main() -> None:
     }
     hsv = HsvSegmenter(**HSV_TARGET)
     print(f"{args.episodes} evaluation seeds per level, first frame, {args.num_points} points")
-    print("| distractors | target pixels | HSV IoU mean (min) | target points, FPS | target points, target_points=0.25 |")
+    print("| distractors | target pixels | HSV IoU mean (min) | target points, FPS "
+          "| target points, target_points=0.25 |")
     print("|---|---|---|---|---|")
     try:
         for level in args.levels:
@@ -68,8 +71,10 @@ def main() -> None:
                 plain.append(lifted_target_points(steps[0.0], frame))
                 reserved.append(lifted_target_points(steps[0.25], frame))
             print(
-                f"| {level} | {100 * statistics.mean(pixels):.2f} % | {statistics.mean(ious):.3f} ({min(ious):.3f}) "
-                f"| {statistics.mean(plain):.1f} (min {min(plain)}) | {statistics.mean(reserved):.1f} (min {min(reserved)}) |",
+                f"| {level} | {100 * statistics.mean(pixels):.2f} % "
+                f"| {statistics.mean(ious):.3f} ({min(ious):.3f}) "
+                f"| {statistics.mean(plain):.1f} (min {min(plain)}) "
+                f"| {statistics.mean(reserved):.1f} (min {min(reserved)}) |",
                 flush=True,
             )
     finally:

@@ -27,7 +27,12 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_attention_dp3 import AttentionDP3Config, DP3Config
 from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
-from lerobot_attention_dp3.sim.benchmark import WORKSPACE_MAX, WORKSPACE_MIN, plot_learning_curves, wilson_interval
+from lerobot_attention_dp3.sim.benchmark import (
+    WORKSPACE_MAX,
+    WORKSPACE_MIN,
+    plot_learning_curves,
+    wilson_interval,
+)
 from lerobot_attention_dp3.sim.evaluate import evaluate
 from lerobot_attention_dp3.sim.scene import RGBDCameraConfig
 
@@ -71,7 +76,9 @@ def trainable_indices(dataset: LeRobotDataset, drop_last: int) -> torch.Tensor:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--dataset", type=Path, required=True, help="a dataset of attention-dp3-sim-record")
     parser.add_argument("--policy", choices=["dp3", "attention_dp3"], default="dp3")
     parser.add_argument("--steps", type=int, default=1200)
@@ -94,18 +101,24 @@ def main() -> None:
     cfg = cfg_cls(calibration_file=str(args.dataset / "calibration.json"), workspace_min=WORKSPACE_MIN,
                   workspace_max=WORKSPACE_MAX, device="cpu", **overrides)
     meta = LeRobotDatasetMetadata("local/so101_clutter_pick", root=args.dataset)
-    delta = {k: [i / meta.fps for i in cfg.observation_delta_indices] for k in meta.features if k.startswith("observation.")}
+    delta = {
+        k: [i / meta.fps for i in cfg.observation_delta_indices]
+        for k in meta.features
+        if k.startswith("observation.")
+    }
     delta[ACTION] = [i / meta.fps for i in cfg.action_delta_indices]
     dataset = LeRobotDataset("local/so101_clutter_pick", root=args.dataset, delta_timestamps=delta)
     policy = make_policy(cfg, ds_meta=dataset.meta)
     preprocessor, postprocessor = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
     t0 = time.perf_counter()
     data = preprocess_all(dataset, preprocessor)
-    print(f"preprocessed {len(dataset)} samples in {time.perf_counter() - t0:.0f} s; config {overrides}", flush=True)
+    print(f"preprocessed {len(dataset)} samples in {time.perf_counter() - t0:.0f} s; config {overrides}",
+          flush=True)
     indices = trainable_indices(dataset, getattr(cfg, "drop_n_last_frames", 0))
     optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
     scheduler = cfg.get_scheduler_preset().build(optimizer, args.steps)
-    camera = RGBDCameraConfig(width=meta.features[cfg.depth_key]["shape"][1], height=meta.features[cfg.depth_key]["shape"][0])
+    depth_shape = meta.features[cfg.depth_key]["shape"]
+    camera = RGBDCameraConfig(width=depth_shape[1], height=depth_shape[0])
     curve = []
     policy.train()
     t0 = time.perf_counter()
@@ -124,14 +137,15 @@ def main() -> None:
         if step % args.eval_every == 0 or step == args.steps:
             train_s = time.perf_counter() - t0
             policy.eval()
-            result = evaluate((policy, preprocessor, postprocessor), levels=[0], episodes_per_level=args.eval_episodes,
-                              camera=camera, progress=False)
+            result = evaluate((policy, preprocessor, postprocessor), levels=[0],
+                              episodes_per_level=args.eval_episodes, camera=camera, progress=False)
             level = result.levels[0]
             point = {"step": step, "successes": level.successes, "episodes": level.episodes,
                      "success_rate": level.success_rate,
                      "ci95": list(wilson_interval(level.successes, level.episodes)),
-                     "loss": sum(losses[-50:]) / len(losses[-50:]), "outcomes": level.outcomes, "train_s": train_s,
-                     "eval_s": result.wall_s, "min_reach_m": [t["min_reach_m"] for t in level.episode_trace]}
+                     "loss": sum(losses[-50:]) / len(losses[-50:]), "outcomes": level.outcomes,
+                     "train_s": train_s, "eval_s": result.wall_s,
+                     "min_reach_m": [t["min_reach_m"] for t in level.episode_trace]}
             fails = {k: v for k, v in level.outcomes.items() if v and k != "success"}
             seen = ""
             if args.train_seeds:
@@ -141,15 +155,17 @@ def main() -> None:
                 seen = f", demonstration seeds {replay.successes}/{replay.episodes}"
             curve.append(point)
             policy.train()
+            median_reach = sorted(point["min_reach_m"])[len(level.episode_trace) // 2]
             print(f"step {step}: {level.successes}/{level.episodes}{seen} loss {point['loss']:.4f} "
                   f"(train {train_s:.0f} s, eval {result.wall_s:.0f} s) {fails} "
-                  f"median reach {sorted(point['min_reach_m'])[len(level.episode_trace) // 2]:.3f} m", flush=True)
+                  f"median reach {median_reach:.3f} m", flush=True)
             t0 = time.perf_counter()
     if args.save:
         for part in (policy, preprocessor, postprocessor):
             part.save_pretrained(args.save)
     if args.out:
-        args.out.write_text(json.dumps({"policy": args.policy, "config": overrides, "curve": curve}, indent=2) + "\n")
+        record = {"policy": args.policy, "config": overrides, "curve": curve}
+        args.out.write_text(json.dumps(record, indent=2) + "\n")
         plot_learning_curves({args.policy: curve}, args.out.with_suffix(".png"))
 
 

@@ -5,16 +5,16 @@ step with LeRobot (the LeRobot CLIs import it through the ``lerobot_policy_atten
 applies the dataset backport of :mod:`.lerobot_backports` where the installed LeRobot needs it.
 """
 
-from .calibration import CameraCalibration, CalibrationError
 from .configuration_attention_dp3 import AttentionDP3Config, DP3Config
-from .modeling_attention_dp3 import AttentionDP3Policy, DP3Policy
-from . import safety  # noqa: F401  (registers the rollout safety steps)
 from .lerobot_backports import apply_dataset_query_backport
+from .modeling_attention_dp3 import AttentionDP3Policy, DP3Policy
+from .perception.calibration import CalibrationError, CameraCalibration
 from .processor_attention_dp3 import (
     AttentionDP3ObservationProcessorStep,
     make_attention_dp3_pre_post_processors,
     make_dp3_pre_post_processors,
 )
+from .robot import safety  # noqa: F401  (registers the rollout safety steps)
 
 apply_dataset_query_backport()  # LeRobot 0.6.1's delta queries decode unused images; see lerobot_backports
 

@@ -19,14 +19,14 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from .calibration import CameraCalibration
+from .perception.calibration import CameraCalibration
+from .perception.geometry import FIELD_CHANNELS
 
 logger = logging.getLogger(__name__)
 
 OBS_POINT_CLOUD = "observation.point_cloud"
 OBS_ATTENTION_FIELDS = "observation.attention_fields"
 
-FIELD_CHANNELS = {"T": 0, "I": 1, "B": 2}
 MASK_SOURCES = ("observation", "grounded_sam2", "hsv", "none")
 FUSIONS = ("late", "shared", "early")
 FIELD_ENCODERS = ("scalar", "geometric")
@@ -244,10 +244,13 @@ class AttentionDP3Config(PreTrainedConfig):
                 f"{2 ** (len(self.down_dims) - 1)} (the U-Net downsamples it)."
             )
         if len(self.workspace_min) != 3 or len(self.workspace_max) != 3:
-            raise ValueError("workspace_min and workspace_max take 3 floats each (x, y, z in metres), e.g. [0,-0.3,0].")
+            raise ValueError(
+                "workspace_min and workspace_max take 3 floats each (x, y, z in metres), e.g. [0,-0.3,0]."
+            )
         if any(lo >= hi for lo, hi in zip(self.workspace_min, self.workspace_max, strict=True)):
             raise ValueError(
-                f"workspace_min {self.workspace_min} must be below workspace_max {self.workspace_max} on every axis."
+                f"workspace_min {self.workspace_min} must be below workspace_max {self.workspace_max} "
+                "on every axis."
             )
         if self.num_points < 1:
             raise ValueError(f"num_points={self.num_points} must be positive.")
@@ -277,7 +280,9 @@ class AttentionDP3Config(PreTrainedConfig):
             if self.mask_source not in MASK_SOURCES:
                 raise ValueError(f"mask_source={self.mask_source!r}: choose one of {MASK_SOURCES}.")
             if self.fusion == "early" and self.field_encoder != "scalar":
-                raise ValueError("field_encoder='geometric' needs fusion 'late' or 'shared' (early has no field encoder).")
+                raise ValueError(
+                    "field_encoder='geometric' needs fusion 'late' or 'shared' (early has no field encoder)."
+                )
 
     @property
     def depth_key(self) -> str:
@@ -311,7 +316,8 @@ class AttentionDP3Config(PreTrainedConfig):
                 raise ValueError(f"The policy needs '{key}' but the dataset has {sorted(features)}. {hint}")
         if self.calibration is None:
             raise ValueError(
-                "No camera calibration: pass --policy.calibration_file=<calibration JSON> (see calibration/README.md)."
+                "No camera calibration: pass --policy.calibration_file=<calibration JSON> "
+                "(see calibration/README.md)."
             )
         calib = CameraCalibration.from_dict(self.calibration, source="in the policy config")
         for key, stream in [(self.depth_key, calib.depth)] + (
@@ -320,7 +326,8 @@ class AttentionDP3Config(PreTrainedConfig):
             shape = tuple(features[key].shape)
             if shape[-2:] != (stream.height, stream.width):
                 raise ValueError(
-                    f"'{key}' is {shape[-1]}x{shape[-2]} but the calibration says {stream.width}x{stream.height}. "
+                    f"'{key}' is {shape[-1]}x{shape[-2]} but the calibration says "
+                    f"{stream.width}x{stream.height}. "
                     "Use the calibration of the camera mode the dataset was recorded with."
                 )
 

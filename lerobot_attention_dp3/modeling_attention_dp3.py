@@ -43,7 +43,6 @@ from .configuration_attention_dp3 import (
 )
 from .inference import InferenceUnets
 
-
 # The live (trained) weights of a checkpoint kept with an EMA, next to model.safetensors (the EMA weights).
 LIVE_WEIGHTS_FILE = "live_model.safetensors"
 
@@ -179,7 +178,10 @@ class AttentionDP3Model(nn.Module):
         features = [self.state_encoder(state.flatten(0, 1))]
         fields = None
         if self.field_channels:
-            fields = batch[OBS_ATTENTION_FIELDS][:, : self.config.n_obs_steps].flatten(0, 1)[..., self.field_channels]
+            fields = (
+                batch[OBS_ATTENTION_FIELDS][:, : self.config.n_obs_steps]
+                .flatten(0, 1)[..., self.field_channels]
+            )
         if self.field_encoder is None and fields is not None:
             features.insert(0, self.point_encoder(torch.cat([xyz, fields], dim=-1)))
         else:
@@ -238,7 +240,10 @@ class AttentionDP3Model(nn.Module):
         trajectory = batch[ACTION]
         noise = torch.randn_like(trajectory)
         timesteps = torch.randint(
-            0, self.noise_scheduler.config.num_train_timesteps, (trajectory.shape[0],), device=trajectory.device
+            0,
+            self.noise_scheduler.config.num_train_timesteps,
+            (trajectory.shape[0],),
+            device=trajectory.device,
         )
         noisy = self.noise_scheduler.add_noise(trajectory, noise, timesteps)
         prediction = self.unet(noisy, timesteps, global_cond=global_cond)
@@ -286,7 +291,9 @@ class AttentionDP3Policy(PreTrainedPolicy):
         # inference holds one copy of the weights. A training checkpoint also holds the live weights
         # (live_model.safetensors), which get_optim_params restores when training resumes.
         self.ema_model: AttentionDP3Model | None = None
-        self._ema_schedule = EMAModel([], decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power)
+        self._ema_schedule = EMAModel(
+            [], decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power
+        )
         # The U-Net copy that samples (CPU kernels, bf16, compiled), derived from the weights and cached
         # out of the module tree and the state dict.
         self._inference_unets = InferenceUnets(config)
@@ -320,8 +327,11 @@ class AttentionDP3Policy(PreTrainedPolicy):
         return self.ema_model if self.ema_model is not None else self.model
 
     def _unet_for_inference(self, model: AttentionDP3Model, batch_size: int) -> nn.Module:
-        """The U-Net that samples a batch of ``batch_size`` (see :class:`~lerobot_attention_dp3.inference.InferenceUnets`)."""
-        return self._inference_unets.get(model.unet, model.sampling_timesteps(), batch_size, model.global_cond_dim)
+        """The U-Net that samples a batch of ``batch_size`` (see
+        :class:`~lerobot_attention_dp3.inference.InferenceUnets`)."""
+        return self._inference_unets.get(
+            model.unet, model.sampling_timesteps(), batch_size, model.global_cond_dim
+        )
 
     # `lerobot-rollout --use_torch_compile=true` sets `compile_model` and also wraps this method in
     # torch.compile. The compile that pays is the frozen U-Net's (see `_compile_for_inference`); tracing
@@ -370,7 +380,7 @@ class AttentionDP3Policy(PreTrainedPolicy):
         return self._queues[ACTION].popleft()
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict | None]:
-        _check_finite(batch, self._observation_keys + [ACTION])
+        _check_finite(batch, [*self._observation_keys, ACTION])
         loss = self.model.compute_loss(batch)
         return loss, {"loss": loss.item()}
 
@@ -438,13 +448,14 @@ class AttentionDP3Policy(PreTrainedPolicy):
 
     @staticmethod
     def _read_weights(model: AttentionDP3Policy, weights_file: str) -> dict[str, Tensor]:
-        """The ``model.*`` tensors of ``weights_file``, without the prefix, checked against ``model.model``."""
+        """The ``model.*`` tensors of ``weights_file``, without the prefix, checked against
+        ``model.model``."""
         try:
             weights = load_file(weights_file, device="cpu")
         except Exception as e:  # safetensors raises its own error types for truncated or corrupt files
             raise CheckpointMismatchError(
-                f"{weights_file} cannot be read ({e}). The file is truncated or corrupt: download or copy the "
-                "checkpoint again."
+                f"{weights_file} cannot be read ({e}). The file is truncated or corrupt: download or copy "
+                "the checkpoint again."
             ) from e
         expected = {"model." + k: v for k, v in model.model.state_dict().items()}
         missing = sorted(set(expected) - set(weights))
@@ -465,14 +476,17 @@ class AttentionDP3Policy(PreTrainedPolicy):
                 hint = "The checkpoint has an attention branch: load it as attention_dp3."
             raise CheckpointMismatchError(
                 f"{weights_file} does not match a {model.name} policy built from its config: "
-                f"{len(missing)} missing (e.g. {missing[:3]}), {len(unexpected)} unexpected (e.g. {unexpected[:3]}), "
+                f"{len(missing)} missing (e.g. {missing[:3]}), "
+                f"{len(unexpected)} unexpected (e.g. {unexpected[:3]}), "
                 f"{len(wrong)} with wrong shapes or dtypes (e.g. {wrong[:3]}). {hint}"
             )
         return {k[len("model.") :]: v for k, v in weights.items()}
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         """LeRobot's model card plus what a user must provide to run this checkpoint."""
-        card = super().generate_model_card(dataset_repo_id, model_type, license, tags, cfg=cfg, dataset_meta=dataset_meta)
+        card = super().generate_model_card(
+            dataset_repo_id, model_type, license, tags, cfg=cfg, dataset_meta=dataset_meta
+        )
         card.text += "\n" + self.requirements_markdown(dataset_meta)
         return card
 
@@ -490,12 +504,15 @@ class AttentionDP3Policy(PreTrainedPolicy):
             f"- RGB-D camera `{c.camera}`: `{c.depth_key}` (uint16 raw depth, "
             f"{depth.get('width')}x{depth.get('height')} at calibration time, unit {depth.get('unit_m')} m)"
             + (f", `{c.rgb_key}` ({color.get('width')}x{color.get('height')})" if c.uses_attention else ""),
-            f"- `observation.state`: {c.robot_state_feature.shape[0] if c.robot_state_feature else '?'} values; "
+            "- `observation.state`: "
+            f"{c.robot_state_feature.shape[0] if c.robot_state_feature else '?'} values; "
             f"`action`: {c.action_feature.shape[0] if c.action_feature else '?'} values",
-            "- The camera calibration is stored in this checkpoint (config.json and policy_preprocessor.json); "
-            "for another camera or an online segmenter run `attention-dp3-configure --checkpoint <this folder> --calibration-file <new.json> --mask-source grounded_sam2`.",
-            f"- Workspace crop (robot base frame, metres): min {list(c.workspace_min)}, max {list(c.workspace_max)}; "
-            f"{c.num_points} points",
+            "- The camera calibration is stored in this checkpoint (config.json and "
+            "policy_preprocessor.json); for another camera or an online segmenter run "
+            "`attention-dp3-configure --checkpoint <this folder> --calibration-file <new.json> "
+            "--mask-source grounded_sam2`.",
+            f"- Workspace crop (robot base frame, metres): min {list(c.workspace_min)}, "
+            f"max {list(c.workspace_max)}; {c.num_points} points",
         ]
         if c.uses_attention:
             lines.append(

@@ -32,13 +32,29 @@ from lerobot.processor import (
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 from torch import Tensor
 
-from . import geometry
-from .calibration import CameraCalibration
-from .configuration_attention_dp3 import MASK_SOURCES, OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD, AttentionDP3Config
+from .configuration_attention_dp3 import (
+    MASK_SOURCES,
+    OBS_ATTENTION_FIELDS,
+    OBS_POINT_CLOUD,
+    AttentionDP3Config,
+)
+from .perception import geometry
+from .perception.calibration import CameraCalibration
 
 logger = logging.getLogger(__name__)
 
 DEPTH_UNITS_M = {"mm": 0.001, "m": 1.0}
+
+
+def observation_is_consumed(tick: int, n_obs_steps: int, n_action_steps: int) -> bool:
+    """Whether the observation of control tick ``tick`` (0 at the episode start) reaches the policy.
+
+    With LeRobot's action queues a chunk is predicted at ticks ``0, k, 2k, ...`` (``k = n_action_steps``)
+    from the last ``n_obs_steps`` observations, so only the ticks ``jk - n_obs_steps + 1 .. jk`` are read;
+    the others can skip rendering or segmenting.
+    """
+    phase = tick % n_action_steps
+    return phase == 0 or phase > n_action_steps - n_obs_steps
 
 
 class EmptyPointCloudError(ValueError):
@@ -134,7 +150,9 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         observation = dict(features.get(PipelineFeatureType.OBSERVATION, {}))
         observation[OBS_POINT_CLOUD] = PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, 3))
         if self.use_mask:
-            observation[OBS_ATTENTION_FIELDS] = PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, 3))
+            observation[OBS_ATTENTION_FIELDS] = PolicyFeature(
+                type=FeatureType.STATE, shape=(self.num_points, 3)
+            )
         return {**features, PipelineFeatureType.OBSERVATION: observation}
 
     def _constants(self, device: torch.device) -> dict[str, Tensor]:
@@ -170,8 +188,9 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         c = self._calib.depth
         if depth.ndim < 3 or depth.shape[-3] != 1 or tuple(depth.shape[-2:]) != (c.height, c.width):
             raise ValueError(
-                f"'{self.depth_key}' has shape {tuple(depth.shape)}; expected (..., 1, {c.height}, {c.width}) "
-                "to match the calibration's depth stream. Check the camera resolution or the calibration file."
+                f"'{self.depth_key}' has shape {tuple(depth.shape)}; "
+                f"expected (..., 1, {c.height}, {c.width}) to match the calibration's depth stream. "
+                "Check the camera resolution or the calibration file."
             )
         if depth.dtype.is_floating_point:
             finite = depth[torch.isfinite(depth) & (depth > 0)]
@@ -202,10 +221,14 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
             f"'{self.mask_key}' has dtype {mask.dtype}; use bool, uint8 (255 = target) or float in [0, 1]."
         )
 
-    def _frame(self, depth_m: Tensor, mask: Tensor | None, const: dict[str, Tensor]) -> tuple[Tensor, Tensor] | None:
+    def _frame(
+        self, depth_m: Tensor, mask: Tensor | None, const: dict[str, Tensor]
+    ) -> tuple[Tensor, Tensor] | None:
         """One frame: (H, W) metres [+ (H, W) bool mask] -> cropped candidate points and their mask values."""
         points_t = geometry.backproject_to_base(depth_m, const["rays_t"], const["T_base_depth"])
-        keep = (depth_m.reshape(-1) > 0) & geometry.in_box_columns(points_t, const["box_min"], const["box_max"])
+        keep = (depth_m.reshape(-1) > 0) & geometry.in_box_columns(
+            points_t, const["box_min"], const["box_max"]
+        )
         index = keep.nonzero().squeeze(1)
         if index.numel() == 0:
             return None
@@ -222,7 +245,7 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
 
     def _sample(self, points: Tensor, on_target: Tensor) -> Tensor:
         """FPS to ``num_points``, reserving ``target_points`` of them for points on the lifted mask."""
-        n_target = int(round(self.target_points * self.num_points)) if on_target.numel() else 0
+        n_target = round(self.target_points * self.num_points) if on_target.numel() else 0
         if n_target == 0 or not bool(on_target.any()):
             return points[geometry.farthest_point_sample(points, self.num_points)]
         target = points[on_target]
@@ -298,7 +321,13 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         return observation
 
     def _compute(
-        self, depth: Tensor, unit_m: float, mask: Tensor | None, const: dict[str, Tensor], index: int, training: bool
+        self,
+        depth: Tensor,
+        unit_m: float,
+        mask: Tensor | None,
+        const: dict[str, Tensor],
+        index: int,
+        training: bool,
     ) -> tuple[Tensor, Tensor | None]:
         depth_m = geometry.depth_to_metres(depth, unit_m, self.max_depth_m)
         candidates = self._frame(depth_m, mask, const)
@@ -342,8 +371,8 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
     ``mask_source``: ``observation`` (the mask comes with the observation: an annotated dataset or a
     simulator's ground truth; the step does nothing), ``grounded_sam2`` or ``hsv`` (segment the RGB image
     ``observation.images.<camera>``; ``segmenter`` holds the segmenter's options, see
-    :func:`lerobot_attention_dp3.segmentation.make_segmenter`), or ``none`` (empty masks: all-background
-    fields). The text prompt is ``prompt`` or else the batch's task string.
+    :func:`lerobot_attention_dp3.perception.segmentation.make_segmenter`), or ``none`` (empty masks:
+    all-background fields). The text prompt is ``prompt`` or else the batch's task string.
 
     At rollout the policy consumes observations only on the tick it samples a chunk and the
     ``n_obs_steps - 1`` ticks before, so segmentation runs on those ticks only (twice per chunk with
@@ -365,7 +394,7 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
         self.mask_key = f"observation.images.{self.camera}_mask"
         self._segmenter = None
         if self.mask_source != "observation":
-            from .segmentation import make_segmenter
+            from .perception.segmentation import make_segmenter
 
             self._segmenter = make_segmenter(self.mask_source, **self.segmenter)
         self.reset()
@@ -395,8 +424,7 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
         self._mask: Tensor | None = None
 
     def _consumed(self, tick: int) -> bool:
-        phase = tick % self.n_action_steps
-        return phase == 0 or phase > self.n_action_steps - self.n_obs_steps
+        return observation_is_consumed(tick, self.n_obs_steps, self.n_action_steps)
 
     def _prompts(self, count: int) -> list[str]:
         if self.mask_source != "grounded_sam2":
@@ -417,10 +445,17 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
         if self._segmenter is None:
             return observation
         if self.rgb_key not in observation:
-            raise KeyError(f"mask_source={self.mask_source!r} segments '{self.rgb_key}', which the observation lacks.")
+            raise KeyError(
+                f"mask_source={self.mask_source!r} segments '{self.rgb_key}', which the observation lacks."
+            )
         rgb = torch.as_tensor(observation[self.rgb_key])
         training = self._current_transition.get(TransitionKey.ACTION) is not None
-        if training or self._mask is None or self._consumed(self._tick) or self._mask.shape[0] != rgb.shape[0]:
+        if (
+            training
+            or self._mask is None
+            or self._consumed(self._tick)
+            or self._mask.shape[0] != rgb.shape[0]
+        ):
             frames = rgb.reshape(-1, *rgb.shape[-3:])
             prompts = self._prompts(rgb.shape[0])
             per_frame = [p for p in prompts for _ in range(frames.shape[0] // len(prompts))]
@@ -435,8 +470,12 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
 def make_attention_dp3_pre_post_processors(
     config: AttentionDP3Config,
     dataset_stats: dict[str, dict[str, Tensor]] | None = None,
-) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
-    """The ``attention_dp3`` pipelines: LeRobot's default steps with the observation step before the normalizer."""
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
+    """The ``attention_dp3`` pipelines: LeRobot's default steps with the observation step before the
+    normalizer."""
     steps = make_default_policy_processor_steps(config, dataset_stats)
     segmentation_step = AttentionDP3SegmentationProcessorStep(
         camera=config.camera,
@@ -463,7 +502,7 @@ def make_attention_dp3_pre_post_processors(
     guard, action_safety = None, None
     state, action = config.robot_state_feature, config.action_feature
     if config.rollout_safety and state is not None and action is not None and state.shape == action.shape:
-        from .safety import make_safety_steps
+        from .robot.safety import make_safety_steps
 
         guard, action_safety = make_safety_steps(config, dataset_stats)
     return make_policy_processor_pipelines(
@@ -476,13 +515,18 @@ def make_attention_dp3_pre_post_processors(
             observation_step,
             steps.normalize,
         ],
-        output_steps=[steps.unnormalize, steps.to_cpu, *([action_safety] if action_safety is not None else [])],
+        output_steps=[
+            steps.unnormalize, steps.to_cpu, *([action_safety] if action_safety is not None else [])
+        ],
     )
 
 
 def make_dp3_pre_post_processors(
     config: AttentionDP3Config,
     dataset_stats: dict[str, dict[str, Tensor]] | None = None,
-) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
     """The ``dp3`` pipelines: the same as ``attention_dp3`` without masks and fields."""
     return make_attention_dp3_pre_post_processors(config, dataset_stats)

@@ -14,7 +14,7 @@ def synthetic_dataset(tmp_path_factory) -> Path:
     ``root/calibration.json`` holds its camera calibration. Tests must not modify the dataset or that
     file (copy them first): the fixture is shared by every test of the session.
     """
-    from lerobot_attention_dp3.synthetic import make_dataset
+    from lerobot_attention_dp3.tools.synthetic import make_dataset
 
     root = tmp_path_factory.mktemp("datasets") / "synthetic_rgbd"
     return make_dataset(root, num_episodes=3, episode_length=12)

@@ -11,9 +11,10 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from lerobot_attention_dp3 import annotate
-from lerobot_attention_dp3.annotate import AnnotationError, annotate_dataset, main, mask_key_for
-from lerobot_attention_dp3.segmentation import HsvSegmenter, save_tiny_grounded_sam2
+from lerobot_attention_dp3.perception.segmentation import HsvSegmenter
+from lerobot_attention_dp3.tools import annotate
+from lerobot_attention_dp3.tools.annotate import AnnotationError, annotate_dataset, main, mask_key_for
+from tests.tiny_segmenters import save_tiny_grounded_sam2
 
 H, W = 48, 64
 EPISODES, FRAMES = 2, 3
@@ -196,7 +197,7 @@ def test_annotate_resumes_after_an_interruption(image_source, tmp_path, monkeypa
     # A segmentation error stops the run instead of writing empty masks.
     monkeypatch.setattr(HsvSegmenter, "segment_frame", failing_after(0, RuntimeError("camera cable pulled")))
     with pytest.raises(
-        AnnotationError, match="segmentation failed in episode 1 .RuntimeError: camera cable pulled."
+        AnnotationError, match=r"segmentation failed in episode 1 .RuntimeError: camera cable pulled."
     ):
         annotate_dataset("local/src", image_source, out, HsvSegmenter("red", morph_kernel=0))
     assert not out.exists()

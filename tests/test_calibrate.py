@@ -19,11 +19,12 @@ import pytest
 from lerobot_attention_dp3.calibrate import charuco, check, cli, handeye
 from lerobot_attention_dp3.calibrate.geometry import invert, project, rigid, rot_x, rot_z, rotation_angle_deg
 from lerobot_attention_dp3.calibrate.realsense import calibration_from_profile, calibration_from_streams
-from lerobot_attention_dp3.calibration import CalibrationError, CameraCalibration, CameraIntrinsics
+from lerobot_attention_dp3.perception.calibration import CalibrationError, CameraCalibration, CameraIntrinsics
 
 W, H = 640, 480
 K_TRUE = np.array([[610.0, 0.0, 322.5], [0.0, 605.0, 236.0], [0.0, 0.0, 1.0]])
 DIST_TRUE = np.array([-0.06, 0.03, 0.0005, -0.0004, 0.0])
+DIST_ZERO = np.zeros(5)  # no lens distortion
 INTR_PINHOLE = CameraIntrinsics(W, H, K_TRUE, np.zeros(5))
 SPEC = charuco.BoardSpec()  # 7x5 squares of 30 mm
 SMALL_SPEC = charuco.BoardSpec(squares_x=5, squares_y=4, square_m=0.02, marker_m=0.015)
@@ -44,7 +45,7 @@ TEXTURES = {SPEC: board_texture(SPEC), SMALL_SPEC: board_texture(SMALL_SPEC)}
 
 
 def render(
-    spec: charuco.BoardSpec, T_cam_board: np.ndarray, K=K_TRUE, dist=np.zeros(5), seed: int = 0
+    spec: charuco.BoardSpec, T_cam_board: np.ndarray, K=K_TRUE, dist=DIST_ZERO, seed: int = 0
 ) -> np.ndarray:
     """(H, W) uint8 view of the board on a grey background, with a little sensor noise."""
     ss = 2
@@ -150,7 +151,7 @@ def test_detection_is_unbiased_on_a_rendered_view():
 
 
 def test_board_not_found_names_the_image():
-    with pytest.raises(charuco.BoardNotFound, match="Image blank.png: found 0 ChArUco corners"):
+    with pytest.raises(charuco.BoardNotFound, match=r"Image blank.png: found 0 ChArUco corners"):
         charuco.detect_board(np.full((H, W), 128, np.uint8), SPEC, source="blank.png")
 
 
@@ -248,7 +249,7 @@ def test_fk_matches_mujoco_model_of_the_same_arm():
     rng = np.random.default_rng(1)
     for _ in range(5):
         q = rng.uniform(-80, 80, 5)
-        for name, value in zip(handeye.JOINTS, q):
+        for name, value in zip(handeye.JOINTS, q, strict=True):
             data.qpos[model.joint(name).qposadr[0]] = np.radians(value)
         mujoco.mj_kinematics(model, data)
         T = fk.forward(q)
@@ -260,7 +261,7 @@ def test_fk_matches_mujoco_model_of_the_same_arm():
 @needs_urdf
 def test_fk_rejects_missing_joints():
     with pytest.raises(CalibrationError, match="'wrist_roll' is missing"):
-        handeye.So101Kinematics().forward({j: 0 for j in handeye.JOINTS[:4]})
+        handeye.So101Kinematics().forward(dict.fromkeys(handeye.JOINTS[:4], 0))
 
 
 # ------------------------------------------------------------------------------------------- hand-eye
@@ -301,7 +302,9 @@ def test_handeye_exact_poses_recover_camera():
 def test_handeye_rendered_images_recover_camera_within_a_millimetre(tmp_path):
     poses = handeye_poses(10, seed=5)
     samples = [
-        handeye.PoseSample(f"pose_{i:02d}", render(SMALL_SPEC, C, seed=i), dict(zip(handeye.JOINTS, q)))
+        handeye.PoseSample(
+            f"pose_{i:02d}", render(SMALL_SPEC, C, seed=i), dict(zip(handeye.JOINTS, q, strict=True))
+        )
         for i, (q, C) in enumerate(poses)
     ]
     result = handeye.calibrate_hand_eye(samples, SMALL_SPEC, INTR_PINHOLE)
@@ -485,11 +488,11 @@ def test_realsense_unsupported_distortion_needs_consent():
     profile = FakeProfile()
     color, depth = profile.streams
     color.intr.model = "distortion.inverse_brown_conrady"
-    with pytest.raises(CalibrationError, match="'inverse_brown_conrady'.*--zero-unsupported-distortion"):
+    with pytest.raises(CalibrationError, match=r"'inverse_brown_conrady'.*--zero-unsupported-distortion"):
         calibration_from_streams(color, depth, 0.001)
     calib = calibration_from_streams(color, depth, 0.001, zero_unsupported_distortion=True)
     assert calib.color.dist.tolist() == [0.0] * 5
-    with pytest.raises(CalibrationError, match="depth scale 0.0"):
+    with pytest.raises(CalibrationError, match=r"depth scale 0.0"):
         calibration_from_streams(color, depth, 0.0)
 
 
@@ -520,7 +523,7 @@ def test_check_draws_base_origin_at_the_hand_computed_pixel(tmp_path):
     assert drawn[220, 370].tolist() == list(check.ORIGIN_COLOR)
     assert drawn[300, 370].tolist() == list(check.AXIS_COLORS["x"])  # along the x axis, 60% of the way
     box_corner = check.project_base_points(calib, np.array([[0.2, 0.1, 0.0]]))[0][0]
-    assert (drawn[int(round(box_corner[1])), int(round(box_corner[0]))] > 0).any()
+    assert (drawn[round(box_corner[1]), round(box_corner[0])] > 0).any()
     assert drawn[10, 10].tolist() == [0, 0, 0]
 
     with pytest.raises(CalibrationError, match="image is 320x240 but the calibration's colour stream is 640"):
@@ -542,7 +545,7 @@ def test_check_reads_a_lerobot_dataset_frame(tmp_path):
     frame = check.load_dataset_frame("local/calib_check", 1, "front", root=root)
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8
     assert frame[5, 5].tolist() == [10, 50, 250]
-    with pytest.raises(CalibrationError, match="no feature 'observation.images.top'"):
+    with pytest.raises(CalibrationError, match=r"no feature 'observation.images.top'"):
         check.load_dataset_frame("local/calib_check", 0, "top", root=root)
 
 

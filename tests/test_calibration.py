@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from lerobot_attention_dp3.calibration import SCHEMA, CalibrationError, CameraCalibration
-from lerobot_attention_dp3.synthetic import make_calibration
+from lerobot_attention_dp3.perception.calibration import SCHEMA, CalibrationError, CameraCalibration
+from lerobot_attention_dp3.tools.synthetic import make_calibration
 
 
 def valid_dict() -> dict:
@@ -31,7 +31,7 @@ def test_dist_is_optional():
 
 
 def test_missing_file_names_the_flag(tmp_path):
-    with pytest.raises(CalibrationError, match="--policy.calibration_file"):
+    with pytest.raises(CalibrationError, match=r"--policy.calibration_file"):
         CameraCalibration.load(tmp_path / "nope.json")
 
 
@@ -56,7 +56,10 @@ def test_malformed_json(tmp_path):
         (lambda d: d["color"].update(dist=[0.1, 0.2]), "color.dist"),
         (lambda d: d.update(T_color_depth=np.diag([2.0, 2.0, 2.0, 1.0]).tolist()), "not a rigid transform"),
         (lambda d: d.update(T_color_depth=np.diag([1.0, 1.0, -1.0, 1.0]).tolist()), "not a rigid transform"),
-        (lambda d: d.update(T_base_color=[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]]), "last row"),
+        (
+            lambda d: d.update(T_base_color=[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]]),
+            "last row",
+        ),
         (lambda d: d.update(T_base_color=[[float("nan")] * 4] * 4), "NaN"),
         (lambda d: d.update(camera=""), "camera"),
     ],

@@ -7,8 +7,8 @@ import pytest
 
 from lerobot_attention_dp3 import AttentionDP3Policy
 from lerobot_attention_dp3.processor_attention_dp3 import make_attention_dp3_pre_post_processors
-from lerobot_attention_dp3.configure import configure_checkpoint
-from lerobot_attention_dp3.synthetic import make_calibration
+from lerobot_attention_dp3.robot.configure import configure_checkpoint
+from lerobot_attention_dp3.tools.synthetic import make_calibration
 from tests.test_modeling import config
 
 
@@ -24,10 +24,16 @@ def test_new_calibration_rewrites_config_and_preprocessor(tmp_path):
     out = configure_checkpoint(tmp_path / "ckpt", tmp_path / "out", calibration_file=tmp_path / "new.json")
     saved = json.loads((out / "config.json").read_text())["calibration"]
     steps = json.loads((out / "policy_preprocessor.json").read_text())["steps"]
-    (step,) = [s["config"]["calibration"] for s in steps if s["registry_name"] == "attention_dp3_observation_processor"]
+    (step,) = [
+        s["config"]["calibration"]
+        for s in steps
+        if s["registry_name"] == "attention_dp3_observation_processor"
+    ]
     assert saved == step == new.to_dict()
-    assert np.allclose(json.loads((tmp_path / "ckpt" / "config.json").read_text())["calibration"]["T_base_color"],
-                       make_calibration(160, 120).T_base_color)  # the source is untouched
+    assert np.allclose(
+        json.loads((tmp_path / "ckpt" / "config.json").read_text())["calibration"]["T_base_color"],
+        make_calibration(160, 120).T_base_color,
+    )  # the source is untouched
     assert AttentionDP3Policy.from_pretrained(out).config.calibration["color"]["width"] == 320
     wrong = make_calibration(160, 120, camera="wrist")
     wrong.save(tmp_path / "wrist.json")
@@ -39,11 +45,15 @@ def test_mask_source_switch_builds_the_segmenter(tmp_path):
     cfg = config()
     AttentionDP3Policy(cfg).save_pretrained(tmp_path / "ckpt")
     make_attention_dp3_pre_post_processors(cfg)[0].save_pretrained(tmp_path / "ckpt")
-    out = configure_checkpoint(tmp_path / "ckpt", tmp_path / "hsv", mask_source="hsv", segmenter={"color": "purple"})
+    out = configure_checkpoint(
+        tmp_path / "ckpt", tmp_path / "hsv", mask_source="hsv", segmenter={"color": "purple"}
+    )
     steps = json.loads((out / "policy_preprocessor.json").read_text())["steps"]
     (seg,) = [s["config"] for s in steps if s["registry_name"] == "attention_dp3_segmentation_processor"]
     assert seg["mask_source"] == "hsv" and seg["segmenter"] == {"color": "purple"}
     assert AttentionDP3Policy.from_pretrained(out).config.mask_source == "hsv"
-    with pytest.raises(ValueError, match="colour|color"):
-        configure_checkpoint(tmp_path / "ckpt", tmp_path / "bad", mask_source="hsv", segmenter={"color": "chartreuse"})
+    with pytest.raises(ValueError, match=r"colour|color"):
+        configure_checkpoint(
+            tmp_path / "ckpt", tmp_path / "bad", mask_source="hsv", segmenter={"color": "chartreuse"}
+        )
     assert not (tmp_path / "bad").exists()

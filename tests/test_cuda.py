@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_attention_dp3 import AttentionDP3Config, AttentionDP3Policy, DP3Config, DP3Policy, geometry
+from lerobot_attention_dp3 import AttentionDP3Config, AttentionDP3Policy, DP3Config, DP3Policy
 from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
 from lerobot_attention_dp3.inference import FiLMEncoder
+from lerobot_attention_dp3.perception import geometry
 from tests.test_inference import inference_unet
 from tests.test_modeling import ACTION_DIM, batch, config
 from tests.test_processor import make_step, rollout_obs, run
@@ -21,7 +22,7 @@ CUDA = torch.device("cuda")
 
 @pytest.fixture(scope="module")
 def frame():
-    from lerobot_attention_dp3.synthetic import Scene, make_calibration, render
+    from lerobot_attention_dp3.tools.synthetic import Scene, make_calibration, render
 
     calib = make_calibration(160, 120)
     return calib, render(Scene.sample(np.random.default_rng(3), num_distractors=3), calib)
@@ -40,7 +41,9 @@ def test_farthest_point_sampling_on_cuda_equals_the_cpu_loop():
 
 def test_projection_on_cuda_matches_cpu():
     g = torch.Generator().manual_seed(0)
-    points = torch.rand(20000, 3, generator=g) * torch.tensor([0.6, 0.5, 0.8]) - torch.tensor([0.3, 0.25, 0.1])
+    points = (
+        torch.rand(20000, 3, generator=g) * torch.tensor([0.6, 0.5, 0.8]) - torch.tensor([0.3, 0.25, 0.1])
+    )
     K = torch.tensor([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
     dist = torch.tensor([0.05, -0.1, 0.001, -0.002, 0.02])
     uv_cpu, vis_cpu = geometry.project_points(points, K, dist, 640, 480)
@@ -128,7 +131,9 @@ def test_training_on_cuda_matches_cpu_and_updates():
     loss, _ = gpu.forward({k: v.to(CUDA) for k, v in batch().items()})
     loss.backward()
     assert torch.isfinite(loss)
-    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in gpu.parameters() if p.requires_grad)
+    assert all(
+        p.grad is not None and torch.isfinite(p.grad).all() for p in gpu.parameters() if p.requires_grad
+    )
     optimizer.step()
     gpu.update()
     assert any(not torch.equal(b, p) for b, p in zip(before, gpu.parameters(), strict=True))

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_attention_dp3 import geometry
+from lerobot_attention_dp3.perception import geometry
 
 
 def reference_fps(points: np.ndarray, n: int, start: int) -> np.ndarray:
@@ -40,7 +40,9 @@ def test_backprojection_of_known_pixels():
     T[:3, 3] = torch.tensor([1.0, 2.0, 3.0])  # depth camera 1, 2, 3 m from the base origin
     points = geometry.backproject_to_base(depth, rays.T.contiguous(), T)
     assert points.shape == (3, 12)
-    assert points[:, 2 * 4 + 3].tolist() == pytest.approx([1 + (3 - 1.5) / 100 * 2, 2 + (2 - 1.0) / 200 * 2, 5.0])
+    assert points[:, 2 * 4 + 3].tolist() == pytest.approx(
+        [1 + (3 - 1.5) / 100 * 2, 2 + (2 - 1.0) / 200 * 2, 5.0]
+    )
     assert points[:, 1 * 4 + 1].tolist() == pytest.approx([1 + (1 - 1.5) / 100 * 0.5, 2.0, 3.5])
     assert points[:, 0].tolist() == pytest.approx([1.0, 2.0, 3.0])  # no depth: the camera origin
 
@@ -106,7 +108,9 @@ def test_projection_matches_opencv_and_rejects_hidden_points():
     K = torch.tensor([[300.0, 0, 159.5], [0, 310.0, 119.5], [0, 0, 1]])
     dist = torch.tensor([0.08, -0.03, 0.001, -0.002, 0.01])
     rng = np.random.default_rng(2)
-    pts = np.stack([rng.uniform(-0.2, 0.2, 200), rng.uniform(-0.15, 0.15, 200), rng.uniform(0.4, 1.0, 200)], -1)
+    pts = np.stack(
+        [rng.uniform(-0.2, 0.2, 200), rng.uniform(-0.15, 0.15, 200), rng.uniform(0.4, 1.0, 200)], -1
+    )
     uv, visible = geometry.project_points(torch.from_numpy(pts).float(), K, dist, 320, 240)
     cv_uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K.double().numpy(), dist.double().numpy())
     cv_uv = np.round(cv_uv.reshape(-1, 2))
@@ -139,7 +143,9 @@ def test_distance_field_equals_the_whole_image_transform():
     for _ in range(20):
         mask = np.zeros((60, 80), np.uint8)
         for _ in range(rng.integers(1, 4)):  # a few blobs, some touching the border
-            cv2.circle(mask, (int(rng.integers(0, 80)), int(rng.integers(0, 60))), int(rng.integers(2, 15)), 1, -1)
+            cv2.circle(
+                mask, (int(rng.integers(0, 80)), int(rng.integers(0, 60))), int(rng.integers(2, 15)), 1, -1
+            )
         whole = cv2.distanceTransform(np.pad(mask, 1), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
         assert np.allclose(geometry.mask_distance_field(mask.astype(bool)), whole / whole.max(), atol=1e-6)
 

@@ -17,7 +17,6 @@ from lerobot_attention_dp3.inference import (
     MatmulConv1d,
     MatmulConvTranspose1d,
 )
-
 from tests.test_modeling import ACTION_DIM, batch, config
 
 
@@ -35,7 +34,9 @@ def test_training_unet_is_lerobots_and_sampling_uses_the_kernels_on_a_copy():
     fast = inference_unet(policy)
     assert isinstance(fast, FiLMScheduledUnet) and fast.unet is not trained
     assert {type(m) for m in fast.modules() if isinstance(m, torch.nn.Conv1d)} == {MatmulConv1d}
-    assert {type(m) for m in fast.modules() if isinstance(m, torch.nn.ConvTranspose1d)} == {MatmulConvTranspose1d}
+    assert {
+        type(m) for m in fast.modules() if isinstance(m, torch.nn.ConvTranspose1d)
+    } == {MatmulConvTranspose1d}
     # float32: the copy shares the weights (no second copy), and its state dict keys are the U-Net's.
     assert all(p is q for p, q in zip(fast.unet.parameters(), trained.parameters(), strict=True))
     assert list(fast.unet.state_dict()) == list(trained.state_dict())
@@ -84,7 +85,9 @@ def test_bf16_inference_is_close_to_fp32():
 
 
 
-@pytest.mark.parametrize("cin, cout, kernel, stride, padding", [(6, 16, 5, 1, 2), (16, 16, 3, 2, 1), (32, 6, 1, 1, 0)])
+@pytest.mark.parametrize(
+    "cin, cout, kernel, stride, padding", [(6, 16, 5, 1, 2), (16, 16, 3, 2, 1), (32, 6, 1, 1, 0)]
+)
 def test_matmul_conv_equals_torch_conv(cin, cout, kernel, stride, padding):
     conv = torch.nn.Conv1d(cin, cout, kernel, stride, padding)
     fast = MatmulConv1d(cin, cout, kernel, stride, padding)
@@ -113,8 +116,12 @@ def test_matmul_conv_transpose_equals_torch(cin, cout, kernel, stride, padding, 
 
 
 def packed_dtypes():
-    return [pytest.param(d, marks=pytest.mark.skipif(d not in PACKED_GEMMS, reason=f"no packed {d} GEMM here"))
-            for d in (torch.float32, torch.bfloat16)]
+    return [
+        pytest.param(
+            d, marks=pytest.mark.skipif(d not in PACKED_GEMMS, reason=f"no packed {d} GEMM here")
+        )
+        for d in (torch.float32, torch.bfloat16)
+    ]
 
 
 @pytest.mark.parametrize("dtype", packed_dtypes())
@@ -177,7 +184,10 @@ def test_bf16_unet_holds_no_float32_weights():
     assert {p.dtype for p in unet.parameters()} == {torch.bfloat16}
     assert not any(p.requires_grad for p in unet.parameters())
     assert {p.dtype for p in policy.model.unet.parameters()} == {torch.float32}
-    assert all(p.data_ptr() != q.data_ptr() for p, q in zip(unet.parameters(), policy.model.unet.parameters()))
+    assert all(
+        p.data_ptr() != q.data_ptr()
+        for p, q in zip(unet.parameters(), policy.model.unet.parameters(), strict=False)
+    )
 
 
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
@@ -202,7 +212,9 @@ def test_film_encoders_run_once_per_chunk_and_match_step_by_step_sampling(dtype)
     stepwise = policy.model.conditional_sample(2, global_cond, noise=noise, unet=unet.unet)
     start = policy.config.n_obs_steps - 1
     assert calls == [2] * len(encoders) * 10
-    assert torch.allclose(scheduled, stepwise[:, start : start + 8].float(), atol=1e-5 if dtype == "float32" else 1e-2)
+    assert torch.allclose(
+        scheduled, stepwise[:, start : start + 8].float(), atol=1e-5 if dtype == "float32" else 1e-2
+    )
     # Two runs on one global_cond tensor each get their own schedule.
     calls.clear()
     with torch.no_grad():

@@ -7,7 +7,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_attention_dp3 import AttentionDP3Config, AttentionDP3Policy, DP3Config, DP3Policy
 from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
 from lerobot_attention_dp3.modeling_attention_dp3 import CheckpointMismatchError, PointNetEncoder
-from lerobot_attention_dp3.synthetic import make_calibration
+from lerobot_attention_dp3.tools.synthetic import make_calibration
 
 STATE_DIM = ACTION_DIM = 6
 N = 64
@@ -34,7 +34,9 @@ def batch(b=2, t=2, seed=0, horizon=16):
     return {
         "observation.state": torch.rand(b, t, STATE_DIM, generator=g) * 2 - 1,
         OBS_POINT_CLOUD: torch.rand(b, t, N, 3, generator=g) * 0.3,
-        OBS_ATTENTION_FIELDS: torch.cat([fields, fields * torch.rand(b, t, N, 1, generator=g), 1 - fields], -1),
+        OBS_ATTENTION_FIELDS: torch.cat(
+            [fields, fields * torch.rand(b, t, N, 1, generator=g), 1 - fields], -1
+        ),
         "action": torch.rand(b, horizon, ACTION_DIM, generator=g) * 2 - 1,
     }
 
@@ -101,7 +103,9 @@ def test_fields_change_the_conditioning_but_dp3_ignores_them():
     attn = AttentionDP3Policy(config())
     b1, b2 = batch(), batch()
     b2[OBS_ATTENTION_FIELDS] = torch.tensor([0.0, 0.0, 1.0]).expand_as(b2[OBS_ATTENTION_FIELDS])  # no target
-    assert not torch.allclose(attn.model._prepare_global_conditioning(b1), attn.model._prepare_global_conditioning(b2))
+    assert not torch.allclose(
+        attn.model._prepare_global_conditioning(b1), attn.model._prepare_global_conditioning(b2)
+    )
     dp3 = DP3Policy(config(DP3Config))
     assert dp3.model.field_encoder is None
     assert torch.equal(dp3.model._prepare_global_conditioning(b1), dp3.model._prepare_global_conditioning(b2))
@@ -132,14 +136,18 @@ def test_select_action_uses_the_executed_part_of_the_chunk():
     policy.reset()
     stacked = {k: v.unsqueeze(1).expand(-1, 2, *v.shape[1:]) for k, v in obs.items()}
     with torch.no_grad():
-        trajectory = policy.model.conditional_sample(1, policy.model._prepare_global_conditioning(stacked), noise)
+        trajectory = policy.model.conditional_sample(
+            1, policy.model._prepare_global_conditioning(stacked), noise
+        )
     assert torch.allclose(first, trajectory[:, 1])  # index n_obs_steps - 1
 
 
 def test_same_noise_same_actions():
     policy = AttentionDP3Policy(config()).eval()
     noise = torch.randn(2, 16, ACTION_DIM)
-    assert torch.equal(policy.predict_action_chunk(batch(), noise=noise), policy.predict_action_chunk(batch(), noise=noise))
+    assert torch.equal(
+        policy.predict_action_chunk(batch(), noise=noise), policy.predict_action_chunk(batch(), noise=noise)
+    )
 
 
 def train_steps(policy, optimizer, steps, seed=0):
@@ -167,8 +175,8 @@ def test_ema_follows_dp3_schedule_and_is_what_gets_saved(tmp_path):
     assert policy._ema_schedule.get_decay(3) == pytest.approx(1 - 3 ** -0.75)
     assert int(policy.ema_model.ema_updates) == 3
     live, ema = list(policy.model.parameters()), list(policy.ema_model.parameters())
-    assert not all(torch.equal(a, b) for a, b in zip(live, ema))
-    assert not all(torch.equal(a, b) for a, b in zip(before, ema))
+    assert not all(torch.equal(a, b) for a, b in zip(live, ema, strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(before, ema, strict=True))
     policy.save_pretrained(tmp_path)
     # model.safetensors (what rollout, evaluation and the Hub load) holds the EMA weights under model.*
     saved = load_file(tmp_path / "model.safetensors")
@@ -215,7 +223,9 @@ def test_resume_restores_live_weights_ema_and_optimizer(tmp_path):
     step, resumed_optimizer, _ = load_training_state(checkpoint, resumed_optimizer, None)
     assert step == 3
     resumed_live, resumed_ema = resumed.model.state_dict(), resumed.ema_model.state_dict()
-    assert all(torch.equal(resumed_live[k], v) for k, v in live.items()), "resumed from other than the live weights"
+    assert all(torch.equal(resumed_live[k], v) for k, v in live.items()), (
+        "resumed from other than the live weights"
+    )
     assert all(torch.equal(resumed_ema[k], v) for k, v in ema.items()), "the EMA weights were not restored"
     assert not any(p.requires_grad for p in resumed.ema_model.parameters())
     assert resumed_optimizer.param_groups[0]["lr"] == 1e-2
@@ -267,7 +277,7 @@ def test_checkpoint_mismatches_fail_loudly(tmp_path):
             AttentionDP3Policy(config()), str(tmp_path / "dp3" / "model.safetensors"), "cpu", False
         )
     AttentionDP3Policy(config(fields=["T"])).save_pretrained(tmp_path / "t_only")
-    with pytest.raises(CheckpointMismatchError, match="wrong shapes|missing"):
+    with pytest.raises(CheckpointMismatchError, match=r"wrong shapes|missing"):
         AttentionDP3Policy._load_as_safetensor(
             AttentionDP3Policy(config()), str(tmp_path / "t_only" / "model.safetensors"), "cpu", False
         )
@@ -318,7 +328,7 @@ def test_masked_loss_without_padding_is_the_plain_loss():
     b = plain.forward(data)[0]
     torch.testing.assert_close(a, b)
     del data["action_is_pad"]
-    with pytest.raises(KeyError, match="action_is_pad.*do_mask_loss_for_padding=false"):
+    with pytest.raises(KeyError, match=r"action_is_pad.*do_mask_loss_for_padding=false"):
         masked.forward(data)
 
 
@@ -369,7 +379,7 @@ def test_non_finite_state_is_rejected():
     policy = AttentionDP3Policy(config()).eval()
     obs = {k: v[:, -1] for k, v in batch(b=1).items() if k != "action"}
     obs["observation.state"][0, 2] = float("nan")
-    with pytest.raises(ValueError, match="observation.state"):
+    with pytest.raises(ValueError, match=r"observation.state"):
         policy.select_action(obs)
     bad = batch()
     bad["action"][0, 0, 0] = float("inf")

@@ -10,7 +10,7 @@ from lerobot_attention_dp3.processor_attention_dp3 import (
     AttentionDP3ObservationProcessorStep,
     EmptyPointCloudError,
 )
-from lerobot_attention_dp3.synthetic import CUBE_SIZE, Scene, make_calibration, render
+from lerobot_attention_dp3.tools.synthetic import CUBE_SIZE, Scene, make_calibration, render
 
 DEPTH = "observation.images.front_depth"
 MASK = "observation.images.front_mask"
@@ -69,7 +69,8 @@ def test_points_lie_on_the_scene_and_fields_on_the_target(calib, scene, frame):
     target = fields[:, 0] == 1
     assert target.any() and (~target).any()
     assert (target <= on_cube[0]).all()  # mask-lifted points are on the target cube
-    assert (on_cube[0].float().mean() - target.float().mean()).abs() < 0.1  # and most target points are lifted
+    # and most target points are lifted
+    assert (on_cube[0].float().mean() - target.float().mean()).abs() < 0.1
     assert torch.equal(fields[:, 2], 1 - fields[:, 0])
     assert (fields[:, 1] <= fields[:, 0]).all() and (fields[:, 1] >= 0).all() and fields[:, 1].max() <= 1
     assert fields[target, 1].max() > 0.3
@@ -128,12 +129,15 @@ def test_bad_masks(calib, frame):
 
 def test_empty_and_full_masks(calib, frame):
     obs = rollout_obs(frame)
-    empty = run(make_step(calib), {DEPTH: obs[DEPTH], MASK: torch.zeros_like(obs[MASK])})[OBS_ATTENTION_FIELDS]
+    empty = run(
+        make_step(calib), {DEPTH: obs[DEPTH], MASK: torch.zeros_like(obs[MASK])}
+    )[OBS_ATTENTION_FIELDS]
     assert torch.equal(empty[0], torch.tensor([[0.0, 0.0, 1.0]]).expand(256, 3))
     full = run(make_step(calib), {DEPTH: obs[DEPTH], MASK: torch.ones(1, 1, 120, 160, dtype=torch.bool)})
     fields = full[OBS_ATTENTION_FIELDS][0]
     assert torch.isfinite(fields).all()
-    assert (fields[:, 0] == 1).all() and (fields[:, 2] == 0).all()  # every cube point is seen by the colour camera
+    # every cube point is seen by the colour camera
+    assert (fields[:, 0] == 1).all() and (fields[:, 2] == 0).all()
     assert 0 < fields[:, 1].max() <= 1
 
 
@@ -246,16 +250,20 @@ def test_segmentation_runs_only_on_the_ticks_the_policy_consumes(frame):
 
 
 def test_none_mask_source_gives_all_background_fields(calib, frame):
-    masks = run(segmentation_step(mask_source="none"), {**rgb_obs(frame), **{DEPTH: rollout_obs(frame)[DEPTH]}})
+    masks = run(
+        segmentation_step(mask_source="none"), {**rgb_obs(frame), **{DEPTH: rollout_obs(frame)[DEPTH]}}
+    )
     fields = run(make_step(calib), masks)[OBS_ATTENTION_FIELDS][0]
     assert torch.equal(fields, torch.tensor([[0.0, 0.0, 1.0]]).expand(256, 3))
 
 
 def test_segmenter_needs_a_prompt_or_task(frame, tmp_path):
-    from lerobot_attention_dp3.segmentation import save_tiny_grounded_sam2
+    from tests.tiny_segmenters import save_tiny_grounded_sam2
 
     detector, sam = save_tiny_grounded_sam2(tmp_path)
-    step = segmentation_step(mask_source="grounded_sam2", segmenter={"detector": str(detector), "sam": str(sam)})
+    step = segmentation_step(
+        mask_source="grounded_sam2", segmenter={"detector": str(detector), "sam": str(sam)}
+    )
     with pytest.raises(ValueError, match="prompt"):
         run(step, rgb_obs(frame))
     transition = {

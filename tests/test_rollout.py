@@ -29,10 +29,10 @@ import torch
 from safetensors.torch import load_file
 
 import lerobot_attention_dp3  # noqa: F401  (registers the policy and its steps)
-from lerobot_attention_dp3.calibration import CameraCalibration, CameraIntrinsics
-from lerobot_attention_dp3.configure import configure_checkpoint
-from lerobot_attention_dp3.safety import ACTION_STEP, GUARD_STEP, add_safety_to_checkpoint
-from lerobot_attention_dp3.synthetic import TASK, Scene, make_calibration, render
+from lerobot_attention_dp3.perception.calibration import CameraCalibration, CameraIntrinsics
+from lerobot_attention_dp3.robot.configure import configure_checkpoint
+from lerobot_attention_dp3.robot.safety import ACTION_STEP, GUARD_STEP, add_safety_to_checkpoint
+from lerobot_attention_dp3.tools.synthetic import TASK, Scene, make_calibration, render
 
 pytestmark = pytest.mark.slow
 
@@ -49,7 +49,9 @@ def rollout_calibration() -> CameraCalibration:
     K = calib.depth.K.copy()
     K[:2] *= scale
     depth = CameraIntrinsics(calib.color.width, calib.color.height, K, calib.depth.dist)
-    return CameraCalibration(calib.camera, calib.color, depth, calib.depth_unit_m, calib.T_color_depth, calib.T_base_color)
+    return CameraCalibration(
+        calib.camera, calib.color, depth, calib.depth_unit_m, calib.T_color_depth, calib.T_base_color
+    )
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +67,9 @@ def checkpoint(synthetic_dataset, tmp_path_factory) -> Path:
         "--policy.push_to_hub=false", "--policy.device=cpu", f"--output_dir={out}", "--steps=2",
         "--batch_size=4", "--num_workers=0", "--save_freq=2",
     ]
-    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", WANDB_MODE="disabled", TQDM_DISABLE="1")
+    env = dict(
+        os.environ, HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", WANDB_MODE="disabled", TQDM_DISABLE="1"
+    )
     result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
     calib_file = out.parent / "rollout_camera.json"
@@ -217,7 +221,7 @@ def build_context(checkpoint: Path, tmp_path: Path, monkeypatch):
     """LeRobot's RolloutConfig and build_rollout_context, parsed from lerobot-rollout's own flags."""
     from threading import Event
 
-    import lerobot.cameras.realsense  # noqa: F401  (registers the camera and robot config types)
+    import lerobot.cameras.realsense  # registers the camera and robot config types
     import lerobot.robots.so_follower  # noqa: F401
     from lerobot.configs import parser
     from lerobot.rollout import RolloutConfig, build_rollout_context
@@ -236,8 +240,8 @@ class Ticks:
     """Drives ticks exactly as ``BaseStrategy.run`` does, and records chunk sampling and guard holds."""
 
     def __init__(self, ctx):
-        from lerobot.rollout.strategies import BaseStrategy
         from lerobot.rollout.configs import BaseStrategyConfig
+        from lerobot.rollout.strategies import BaseStrategy
 
         self.ctx = ctx
         self.strategy = BaseStrategy(BaseStrategyConfig())
@@ -279,9 +283,9 @@ def assert_safe(goals: list[dict[str, float]], limits: dict[str, np.ndarray], st
         assert list(goal) == MOTORS, f"goal {i} keys {list(goal)}: not in motor order"
         values = as_array(goal)
         assert np.isfinite(values).all(), f"goal {i} is not finite: {values}"
-        assert (values >= limits["joint_min"] - 1e-6).all() and (values <= limits["joint_max"] + 1e-6).all(), (
-            f"goal {i} {values} outside [{limits['joint_min']}, {limits['joint_max']}]"
-        )
+        assert (
+            (values >= limits["joint_min"] - 1e-6).all() and (values <= limits["joint_max"] + 1e-6).all()
+        ), f"goal {i} {values} outside [{limits['joint_min']}, {limits['joint_max']}]"
         assert (np.abs(values - previous) <= limits["max_delta"] + 1e-6).all(), (
             f"goal {i} moves {np.abs(values - previous)} > max_delta {limits['max_delta']}"
         )
@@ -306,7 +310,9 @@ def test_checkpoint_has_the_safety_steps(checkpoint):
     assert limits["joint_min"][5] == pytest.approx(-0.05) and limits["joint_max"][5] == pytest.approx(1.05)
 
 
-def test_actions_reach_the_bus_in_motor_order_within_limits_at_chunk_cadence(checkpoint, hardware, tmp_path, monkeypatch):
+def test_actions_reach_the_bus_in_motor_order_within_limits_at_chunk_cadence(
+    checkpoint, hardware, tmp_path, monkeypatch
+):
     holder, _ = hardware
     ticks = Ticks(build_context(checkpoint, tmp_path, monkeypatch))
     bus = holder["bus"]
@@ -361,8 +367,10 @@ def test_bad_frames_hold_the_arm(fault, checkpoint, hardware, tmp_path, monkeypa
     assert ticks.chunk_ticks == [0, 8, 16]  # the policy kept its cadence through the fault
 
 
-def test_policy_exception_ends_stock_rollout_and_holds_with_the_wrapper(checkpoint, hardware, tmp_path, monkeypatch):
-    from lerobot_attention_dp3.rollout import make_holding
+def test_policy_exception_ends_stock_rollout_and_holds_with_the_wrapper(
+    checkpoint, hardware, tmp_path, monkeypatch
+):
+    from lerobot_attention_dp3.robot.rollout import make_holding
 
     holder, _ = hardware
     ctx = build_context(checkpoint, tmp_path, monkeypatch)
@@ -395,7 +403,7 @@ def test_policy_exception_ends_stock_rollout_and_holds_with_the_wrapper(checkpoi
 
 
 def test_lost_camera_frame_holds_with_the_wrapper(checkpoint, hardware, tmp_path, monkeypatch):
-    from lerobot_attention_dp3.rollout import make_holding
+    from lerobot_attention_dp3.robot.rollout import make_holding
 
     holder, frames = hardware
     ctx = build_context(checkpoint, tmp_path, monkeypatch)
@@ -424,7 +432,7 @@ def test_rollout_command_runs_the_arm_and_releases_torque(entry, checkpoint, har
     from lerobot.scripts import lerobot_rollout
 
     from lerobot_attention_dp3 import AttentionDP3Policy
-    from lerobot_attention_dp3 import rollout as attention_rollout
+    from lerobot_attention_dp3.robot import rollout as attention_rollout
 
     holder, _ = hardware
     chunks = []
@@ -453,7 +461,7 @@ def test_rollout_command_runs_the_arm_and_releases_torque(entry, checkpoint, har
 
 
 def test_action_step_clamps_and_holds_on_non_finite_actions():
-    from lerobot_attention_dp3.safety import AttentionDP3ActionSafetyStep, safety_channel
+    from lerobot_attention_dp3.robot.safety import AttentionDP3ActionSafetyStep, safety_channel
 
     step = AttentionDP3ActionSafetyStep([-90.0, 0.0], [90.0, 100.0], [5.0, 10.0], channel="unit_test")
     channel = safety_channel("unit_test")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_attention_dp3.segmentation import (
+from lerobot_attention_dp3.perception.segmentation import (
     GroundedSam2Segmenter,
     GroundTruthSegmenter,
     HsvSegmenter,
@@ -17,8 +17,8 @@ from lerobot_attention_dp3.segmentation import (
     as_bool_masks,
     make_segmenter,
     masks_to_dataset_images,
-    save_tiny_grounded_sam2,
 )
+from tests.tiny_segmenters import save_tiny_grounded_sam2
 
 H, W = 480, 640
 
@@ -128,7 +128,7 @@ def test_torch_float_batch_matches_numpy_batch():
 def test_nothing_found_is_counted_and_warned_once(caplog):
     segmenter = HsvSegmenter("red", warn_interval_s=60.0)
     blank = grey_noise()[None]
-    with caplog.at_level(logging.WARNING, logger="lerobot_attention_dp3.segmentation"):
+    with caplog.at_level(logging.WARNING, logger="lerobot_attention_dp3.perception.segmentation"):
         first = segmenter.segment(blank, ["red cube"])
         second = segmenter.segment(np.concatenate([blank, blank]), ["red cube"])
     assert not first.any() and not second.any() and second.shape == (2, H, W)
@@ -250,7 +250,7 @@ def test_grounded_sam2_configuration_errors(tiny_models, tmp_path):
     missing = tmp_path / "no_such_model"
     with pytest.raises(SegmenterConfigError, match=f"detector folder {missing} does not exist"):
         GroundedSam2Segmenter(str(missing), str(sam), local_files_only=True)
-    with pytest.raises(SegmenterConfigError, match="no config.json"):
+    with pytest.raises(SegmenterConfigError, match=r"no config.json"):
         GroundedSam2Segmenter(str(tmp_path), str(sam), local_files_only=True)
     with pytest.raises(SegmenterConfigError, match="is a 'sam2' model, expected grounding-dino"):
         GroundedSam2Segmenter(str(sam), str(sam), local_files_only=True)

@@ -1,4 +1,5 @@
-"""The clutter benchmark: confidence intervals, and a miniature of the whole path (record, train, evaluate)."""
+"""The clutter benchmark: confidence intervals, and a miniature of the whole path (record, train,
+evaluate)."""
 
 import json
 
@@ -28,8 +29,8 @@ def test_miniature_benchmark_writes_json_table_and_plot(tmp_path):
     main([
         "--output", str(out), "--variants", "attention_dp3", "--episodes", "2", "--steps", "2",
         "--save-freq", "2", "--batch-size", "4", "--unet-preset", "tiny", "--num-points", "128",
-        "--eval-episodes", "1", "--levels", "0", "3", "--max-episode-steps", "12", "--width", "160", "--height", "120",
-        "--curve-episodes", "2",
+        "--eval-episodes", "1", "--levels", "0", "3", "--max-episode-steps", "12", "--width", "160",
+        "--height", "120", "--curve-episodes", "2",
     ])
     saved = json.loads((out / "results.json").read_text())
     assert saved["config"]["action_space"] == "joint"  # the real arm's action space by default
@@ -51,9 +52,11 @@ def test_miniature_benchmark_writes_json_table_and_plot(tmp_path):
     assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     eval_file = out / "eval" / "attention_dp3__gt.json"
     before = eval_file.stat().st_mtime
-    main(["--output", str(out), "--variants", "attention_dp3", "--episodes", "2", "--steps", "2", "--save-freq", "2",
-          "--batch-size", "4", "--unet-preset", "tiny", "--num-points", "128", "--eval-episodes", "1", "--levels", "0", "3",
-          "--max-episode-steps", "12", "--width", "160", "--height", "120", "--curve-episodes", "2"])
+    main(["--output", str(out), "--variants", "attention_dp3", "--episodes", "2", "--steps", "2",
+          "--save-freq", "2", "--batch-size", "4", "--unet-preset", "tiny", "--num-points", "128",
+          "--eval-episodes", "1", "--levels", "0", "3", "--max-episode-steps", "12", "--width", "160",
+          "--height", "120", "--curve-episodes", "2"])
     assert eval_file.stat().st_mtime == before  # a complete stage is not run again
     with pytest.raises(SystemExit, match="joint actions but --action-space is ee_delta"):
-        main(["--output", str(out), "--variants", "attention_dp3", "--action-space", "ee_delta", "--steps", "2"])
+        main(["--output", str(out), "--variants", "attention_dp3", "--action-space", "ee_delta",
+              "--steps", "2"])

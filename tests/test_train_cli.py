@@ -344,7 +344,8 @@ def followups(trained, synthetic_dataset, calibration_file, workdir) -> dict[str
     train = _console("lerobot-train", "lerobot.scripts.lerobot_train")
     clis = {
         "resume": Cli(
-            train + [
+            [
+                *train,
                 "--resume=true",
                 f"--config_path={resumed}/checkpoints/last/pretrained_model/train_config.json",
                 f"--output_dir={resumed}",  # the copy, not the output_dir recorded in train_config.json
@@ -356,7 +357,8 @@ def followups(trained, synthetic_dataset, calibration_file, workdir) -> dict[str
             env=_env(OMP_NUM_THREADS="1"),
         ),
         "finetune": Cli(
-            train + [
+            [
+                *train,
                 f"--policy.path={source}/checkpoints/last/pretrained_model",
                 f"--dataset.repo_id={REPO_ID}",
                 f"--dataset.root={synthetic_dataset}",
@@ -717,5 +719,7 @@ def test_truncated_weights_file_raises(trained, workdir):
     copy = _copy_checkpoint(trained["attention_dp3"].checkpoint(STEPS), workdir / "bad" / "truncated")
     data = (copy / "model.safetensors").read_bytes()
     (copy / "model.safetensors").write_bytes(data[: len(data) // 2])
-    with pytest.raises(CheckpointMismatchError, match=r"model\.safetensors cannot be read.*copy the checkpoint again"):
+    with pytest.raises(
+        CheckpointMismatchError, match=r"model\.safetensors cannot be read.*copy the checkpoint again"
+    ):
         AttentionDP3Policy.from_pretrained(copy)

@@ -10,16 +10,16 @@ import pytest
 import torch
 
 pytest.importorskip("rerun")
-from rerun.experimental import RrdReader  # noqa: E402
+from rerun.experimental import RrdReader
 
-from lerobot_attention_dp3 import AttentionDP3Config, AttentionDP3Policy, DP3Config  # noqa: E402
-from lerobot_attention_dp3.geometry import FIELD_NAMES  # noqa: E402
-from lerobot_attention_dp3.processor_attention_dp3 import (  # noqa: E402
+from lerobot_attention_dp3 import AttentionDP3Config, AttentionDP3Policy, DP3Config
+from lerobot_attention_dp3.perception.geometry import FIELD_NAMES
+from lerobot_attention_dp3.processor_attention_dp3 import (
     make_attention_dp3_pre_post_processors,
     make_dp3_pre_post_processors,
 )
-from lerobot_attention_dp3.synthetic import STATE_NAMES, Scene, make_calibration, render  # noqa: E402
-from lerobot_attention_dp3.viz import PolicyView, ee_position_dims, main, open_recording  # noqa: E402
+from lerobot_attention_dp3.tools.synthetic import STATE_NAMES, Scene, make_calibration, render
+from lerobot_attention_dp3.tools.viz import PolicyView, ee_position_dims, main, open_recording
 
 REPO_ID = "local/synthetic_rgbd"
 WORKSPACE_MIN = [0.0, -0.3, 0.002]
@@ -117,7 +117,9 @@ def test_cli_with_checkpoint_logs_what_the_policy_sees(synthetic_dataset, datase
         assert sorted(r["t"] for r in predicted) == list(range(8)), name
         values = np.array([r["Scalars:scalars"] for r in predicted]).ravel()
         margin = 0.05 * (stats["max"][i] - stats["min"][i]) + 1e-5
-        low, high = min(stats["min"][i] - margin, state["min"][i]), max(stats["max"][i] + margin, state["max"][i])
+        low, high = (
+            min(stats["min"][i] - margin, state["min"][i]), max(stats["max"][i] + margin, state["max"][i])
+        )
         assert np.all(values >= low) and np.all(values <= high), name
         assert sorted(r["t"] for r in rows[f"/action/{name}/dataset"]) == list(range(5)), name
     strips = by_frame(rows["/world/action_chunk"], "LineStrips3D:strips")
@@ -131,7 +133,8 @@ def test_cli_without_checkpoint_needs_calibration_and_box(synthetic_dataset, tmp
     base = ["--dataset-repo-id", REPO_ID, "--dataset-root", str(synthetic_dataset), "--output", str(output)]
     with pytest.raises(SystemExit, match="--calibration-file"):
         main(base)
-    main(base + [
+    main([
+        *base,
         "--frames", "3:5", "--calibration-file", str(synthetic_dataset / "calibration.json"),
         "--num-points", "128",
         "--workspace-min", *map(str, WORKSPACE_MIN), "--workspace-max", *map(str, WORKSPACE_MAX),

@@ -1,7 +1,7 @@
 """Camera calibration tools for an RGB-D camera watching an SO-101 arm.
 
 Every tool writes the ``lerobot_attention_dp3.calibration/1`` JSON of
-:mod:`lerobot_attention_dp3.calibration` through :meth:`CameraCalibration.save`:
+:mod:`lerobot_attention_dp3.perception.calibration` through :meth:`CameraCalibration.save`:
 
 - :mod:`.charuco`: printable ChArUco board, detection, intrinsics and distortion, board pose.
 - :mod:`.realsense`: intrinsics, depth unit and depth-to-colour transform read from a RealSense.

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from lerobot_attention_dp3.calibrate.geometry import project, rigid
-from lerobot_attention_dp3.calibration import CalibrationError, CameraIntrinsics, read_json
+from lerobot_attention_dp3.perception.calibration import CalibrationError, CameraIntrinsics, read_json
 
 # A view needs this many ChArUco corners to take part in a calibration or a pose (a homography needs 4;
 # 6 non-collinear corners keep a single view from being degenerate).
@@ -136,7 +136,9 @@ class BoardSpec:
     @classmethod
     def load(cls, path: str | Path) -> BoardSpec:
         data = read_json(
-            path, "Board file", "Pass the JSON written next to the board PNG by `attention-dp3-calibrate board`."
+            path,
+            "Board file",
+            "Pass the JSON written next to the board PNG by `attention-dp3-calibrate board`.",
         )
         return cls.from_dict(data, source=str(path))
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_attention_dp3.calibrate import charuco, check, handeye
-from lerobot_attention_dp3.calibration import CalibrationError, CameraCalibration, CameraIntrinsics
+from lerobot_attention_dp3.perception.calibration import CalibrationError, CameraCalibration, CameraIntrinsics
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 DEFAULT_WORKSPACE_MIN = (0.10, -0.25, 0.0)

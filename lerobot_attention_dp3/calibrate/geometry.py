@@ -5,7 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from lerobot_attention_dp3.calibration import CameraIntrinsics
+from lerobot_attention_dp3.perception.calibration import CameraIntrinsics
+from lerobot_attention_dp3.perception.calibration import rigid_inverse as invert  # noqa: F401 (re-exported)
 
 
 def rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -14,12 +15,6 @@ def rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
     return T
-
-
-def invert(T: np.ndarray) -> np.ndarray:
-    """Rigid inverse of a (4, 4) transform: T_a_b -> T_b_a."""
-    R, t = T[:3, :3], T[:3, 3]
-    return rigid(R.T, -R.T @ t)
 
 
 def rot_x(a: float) -> np.ndarray:

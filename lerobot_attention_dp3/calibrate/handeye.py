@@ -47,7 +47,7 @@ from lerobot_attention_dp3.calibrate.charuco import (
     detect_board,
 )
 from lerobot_attention_dp3.calibrate.geometry import invert, project, rigid, rot_x, rot_z, rotation_angle_deg
-from lerobot_attention_dp3.calibration import CalibrationError, CameraIntrinsics, read_json
+from lerobot_attention_dp3.perception.calibration import CalibrationError, CameraIntrinsics, read_json
 
 JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll")
 BASE_LINK = "base_link"

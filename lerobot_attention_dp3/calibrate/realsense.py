@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from lerobot_attention_dp3.calibrate.geometry import rigid
-from lerobot_attention_dp3.calibration import (
+from lerobot_attention_dp3.perception.calibration import (
     CalibrationError,
     CameraCalibration,
     CameraIntrinsics,

@@ -18,7 +18,7 @@ module relies on, and for which versions, is in its docstring.
 """
 
 from .copies import InferenceUnets, compile_for_inference, inference_copy
-from .film import FiLMEncoder, FiLMScheduledUnet, FiLMSchedule
+from .film import FiLMEncoder, FiLMSchedule, FiLMScheduledUnet
 from .gemm import PACKED_GEMMS, GemmInference, MatmulConv1d, MatmulConvTranspose1d, use_matmul_convs
 
 __all__ = [

@@ -62,7 +62,10 @@ def compile_for_inference(unet: nn.Module, example: tuple[Tensor, Tensor, Tensor
     import torch._inductor.config as inductor_config
 
     for module in unet.modules():
-        if isinstance(module, DiffusionConditionalResidualBlock1d) and isinstance(module.cond_encoder, FiLMEncoder):
+        if (
+            isinstance(module, DiffusionConditionalResidualBlock1d)
+            and isinstance(module.cond_encoder, FiLMEncoder)
+        ):
             module.cond_encoder = nn.Sequential(*module.cond_encoder)
         elif isinstance(module, GemmInference):
             module.pack_weights = False
@@ -77,7 +80,7 @@ def compile_for_inference(unet: nn.Module, example: tuple[Tensor, Tensor, Tensor
     sample, timestep, global_cond = example
     try:
         unet(sample, timestep, global_cond=global_cond)
-    except Exception as exc:  # noqa: BLE001 -- any compiler failure: run eagerly instead
+    except Exception as exc:  # any compiler failure: run eagerly instead
         logger.warning(
             "compile_model: torch.compile failed (%s: %s); running the U-Net eagerly. Install a C++ "
             "compiler (for example g++) or set --policy.compile_model=false.", type(exc).__name__, exc,

@@ -35,9 +35,13 @@ class FiLMSchedule:
         if the U-Net built its vector differently, the whole run falls back to computing as usual.
         """
         if self._valid is None:
-            self._valid = cond.shape == self.conds[self.step].shape and torch.equal(cond, self.conds[self.step])
+            self._valid = (
+                cond.shape == self.conds[self.step].shape and torch.equal(cond, self.conds[self.step])
+            )
             if not self._valid:
-                logger.warning("The U-Net's FiLM conditioning differs from the precomputed one; computing it per step.")
+                logger.warning(
+                    "The U-Net's FiLM conditioning differs from the precomputed one; computing it per step."
+                )
         return self._valid
 
 

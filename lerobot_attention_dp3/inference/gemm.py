@@ -82,7 +82,12 @@ class MatmulConv1d(GemmInference, nn.Conv1d):
     """
 
     def forward(self, x: Tensor) -> Tensor:
-        if x.device.type != "cpu" or self.groups != 1 or self.dilation != (1,) or self.padding_mode != "zeros":
+        if (
+            x.device.type != "cpu"
+            or self.groups != 1
+            or self.dilation != (1,)
+            or self.padding_mode != "zeros"
+        ):
             return super().forward(x)
         (k,), (stride,), (pad,) = self.kernel_size, self.stride, self.padding
         columns = nn.functional.pad(x, (pad, pad)).unfold(2, k, stride)  # (B, C, L_out, k)
@@ -111,7 +116,8 @@ class MatmulConvTranspose1d(GemmInference, nn.ConvTranspose1d):
         weight = self.weight.reshape(self.in_channels, self.out_channels * k).t()  # (C_out * k, C_in)
         contributions = self._matmul(rows, weight, None).reshape(batch, length, -1).transpose(1, 2)
         full = (length - 1) * stride + k
-        out = nn.functional.fold(contributions, (1, full + extra), (1, k), stride=(1, stride))  # (B, C_out, 1, .)
+        # (B, C_out, 1, .)
+        out = nn.functional.fold(contributions, (1, full + extra), (1, k), stride=(1, stride))
         out = out[:, :, 0, pad : full + extra - pad]
         return out + self.bias[:, None] if self.bias is not None else out
 

@@ -43,8 +43,8 @@ from lerobot_attention_dp3.sim.scene import (
 __all__ = [
     "ACTION_SPACES",
     "DEFAULT_ACTION_SPACE",
-    "EE_DELTA_ACTION_NAMES",
     "DISTRACTOR_SETS",
+    "EE_DELTA_ACTION_NAMES",
     "EVAL_DISTRACTORS",
     "FPS",
     "LIFT_SUCCESS_M",

@@ -94,7 +94,9 @@ def train(variant: str, dataset: Path, run: Path, args: argparse.Namespace) -> P
     common = [f"--steps={args.steps}", f"--save_freq={args.save_freq}", "--log_freq=100",
               f"--num_workers={args.num_workers}"]
     if done:
-        command = [f"--config_path={checkpoint / 'train_config.json'}", "--resume=true", f"--output_dir={run}"]
+        command = [
+            f"--config_path={checkpoint / 'train_config.json'}", "--resume=true", f"--output_dir={run}"
+        ]
     else:
         command = [
             *VARIANTS[variant],
@@ -124,7 +126,7 @@ def mask_condition(name: str) -> dict:
     if name == "gt":
         return {}
     if name == "hsv":
-        from lerobot_attention_dp3.segmentation import HsvSegmenter
+        from lerobot_attention_dp3.perception.segmentation import HsvSegmenter
 
         segmenter = HsvSegmenter(**HSV_TARGET)
         return {"mask_fn": lambda rgb: segmenter.segment(rgb[None], [""])[0]}
@@ -226,7 +228,8 @@ def summarise(results: dict[str, dict], levels: list[int]) -> dict:
                 "successes": level["successes"], "episodes": level["episodes"],
                 "success_rate": level["success_rate"], "ci95": [lo, hi], "outcomes": level["outcomes"],
             }
-        summary[name] = {"levels": rows, "mean_success_rate": sum(r["success_rate"] for r in rows.values()) / len(rows)}
+        mean = sum(r["success_rate"] for r in rows.values()) / len(rows)
+        summary[name] = {"levels": rows, "mean_success_rate": mean}
     return summary
 
 
@@ -237,9 +240,13 @@ def markdown_table(summary: dict, levels: list[int]) -> str:
         cells = []
         for level in levels:
             r = row["levels"][str(level)]
-            cells.append(f"{r['success_rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] ({r['successes']}/{r['episodes']})")
+            cells.append(
+                f"{r['success_rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] "
+                f"({r['successes']}/{r['episodes']})"
+            )
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {row['mean_success_rate']:.2f} |")
-    lines += ["", "Outcome of every episode (counts per level, classes of `lerobot_attention_dp3.sim.outcomes`):",
+    lines += ["",
+              "Outcome of every episode (counts per level, classes of `lerobot_attention_dp3.sim.outcomes`):",
               "",
               "| policy / masks | level | " + " | ".join(o.replace("_", " ") for o in OUTCOMES) + " |",
               "|" + "---|" * (len(OUTCOMES) + 2)]
@@ -298,7 +305,8 @@ def run(args: argparse.Namespace) -> dict:
         # dp3 reads no mask: one evaluation is enough for every mask condition.
         for mask in args.masks if variant != "dp3" else args.masks[:1]:
             name = variant if len(args.masks) == 1 or variant == "dp3" else f"{variant} / {mask}"
-            results[name] = evaluate_variant(checkpoint, mask, output / "eval" / f"{variant}__{mask.replace(':', '')}.json", args)
+            eval_file = output / "eval" / f"{variant}__{mask.replace(':', '')}.json"
+            results[name] = evaluate_variant(checkpoint, mask, eval_file, args)
     summary = summarise(results, args.levels)
     meta = {k: v for k, v in vars(args).items() if k not in ("func", "output")}  # no machine paths
     (output / "results.json").write_text(json.dumps({"config": meta, "results": summary}, indent=2) + "\n")
@@ -312,7 +320,8 @@ def run(args: argparse.Namespace) -> dict:
             steps = ", ".join(f"{p['step']}: {p['successes']}/{p['episodes']}" for p in points)
             print(f"learning curve {name}: {steps}")
     print(table)
-    print(f"results: {output / 'results.json'}\nplot: {output / 'clutter.png'}\n(total {time.perf_counter() - start:.0f} s)")
+    print(f"results: {output / 'results.json'}\nplot: {output / 'clutter.png'}\n"
+          f"(total {time.perf_counter() - start:.0f} s)")
     return summary
 
 
@@ -355,7 +364,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu")
     p.add_argument(
         "--quick", action="store_true",
-        help="the README's main job: Attention-DP3 only, 300 training steps, 10 episodes at 0 and 3 distractors",
+        help="the README's main job: Attention-DP3 only, 300 training steps, 10 episodes at 0 and 3 "
+        "distractors",
     )
     return p
 

@@ -38,6 +38,7 @@ import torch
 from lerobot.policies.utils import prepare_observation_for_inference
 from tqdm import tqdm
 
+from lerobot_attention_dp3.processor_attention_dp3 import observation_is_consumed
 from lerobot_attention_dp3.sim.env import (
     ACTION_SPACES,
     DEFAULT_ACTION_SPACE,
@@ -114,10 +115,7 @@ class LeRobotPolicy:
         """Every step, or the steps whose observations are in the queue when a chunk is predicted: with
         ``k = n_action_steps``, chunks are predicted at steps 0, k, 2k, ... from the last ``n_obs_steps``
         observations."""
-        if self._every_step:
-            return True
-        r = step % self._n_act
-        return r == 0 or r > self._n_act - self._n_obs
+        return self._every_step or observation_is_consumed(step, self._n_obs, self._n_act)
 
     def act(self, observation: dict[str, Any] | None) -> np.ndarray:
         with torch.inference_mode():
@@ -258,6 +256,9 @@ def evaluate(
 ) -> EvalResult:
     """Run ``episodes_per_level`` episodes at each distractor level and count successes.
 
+    Reproducible: every episode runs with torch's RNG seeded by its episode seed (the policy's sampling
+    noise), so the same policy gives the same result on every run, whatever ran before in the process.
+
     Args:
         policy: an :class:`EvalPolicy`, a LeRobot ``(policy, preprocessor, postprocessor)`` tuple, or a
             function from a policy observation to a (4,) action (see :func:`as_eval_policy`).
@@ -343,6 +344,17 @@ def _run_episode(
     runner.reset(env)
     trace = EpisodeTrace()
     trace.start(env)
+    # The policy's sampling noise comes from torch's RNG: seeded by the episode (in a forked state, so the
+    # caller's RNG is left as it was), an episode's result depends only on the policy and its seed, not on
+    # what ran before it in the process.
+    devices = [torch.device(device).index or 0] if torch.device(device).type == "cuda" else []
+    with torch.random.fork_rng(devices=devices):
+        torch.manual_seed(seed)
+        _run_steps(env, runner, device, result, trace)
+    return trace
+
+
+def _run_steps(env, runner: EvalPolicy, device: str, result: EvalResult, trace: EpisodeTrace) -> None:
     for step in range(env.max_episode_steps):
         observation = None
         if runner.needs_observation(step):
@@ -358,7 +370,6 @@ def _run_episode(
         trace.update(env, info["is_success"])
         if terminated or truncated:
             break
-    return trace
 
 
 def load_lerobot_policy(path: str | Path, device: str = "cpu"):

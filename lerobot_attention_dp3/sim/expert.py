@@ -61,7 +61,10 @@ class PickCubeExpert:
     """
 
     def __init__(
-        self, action_scale: float, lift_height_m: float = LIFT_HEIGHT_M, hover_tolerance_m: float = HOVER_TOLERANCE_M
+        self,
+        action_scale: float,
+        lift_height_m: float = LIFT_HEIGHT_M,
+        hover_tolerance_m: float = HOVER_TOLERANCE_M,
     ):
         if action_scale <= 0:
             raise ValueError(f"action_scale is {action_scale}: pass the environment's positive action_scale.")

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from lerobot_attention_dp3.calibration import CameraCalibration
+from lerobot_attention_dp3.perception.calibration import CameraCalibration
 from lerobot_attention_dp3.sim.env import SO101ClutterPickEnv
 from lerobot_attention_dp3.sim.scene import RGBDCameraConfig
 

@@ -83,7 +83,7 @@ class RecordConfig:
     repo_id: str = DEFAULT_REPO_ID
     num_episodes: int = 10
     seed: int = 0
-    camera: RGBDCameraConfig = RGBDCameraConfig()
+    camera: RGBDCameraConfig = RGBDCameraConfig()  # noqa: RUF009 (frozen dataclass: one shared value is safe)
     distractors: tuple[int, int] = (0, 2)
     distractor_set: str = "train"
     dart_sigma: float = 0.1
@@ -306,7 +306,9 @@ def dataset_card(config: RecordConfig, summary: RecordSummary, calibration: dict
         (
             "`action`",
             f"float32 ({len(ACTION_SPACES[config.action_space])},)",
-            ", ".join(f"`{n}`" for n in ACTION_SPACES[config.action_space]) + ": " + _ACTION_MEANING[config.action_space],
+            ", ".join(f"`{n}`" for n in ACTION_SPACES[config.action_space])
+            + ": "
+            + _ACTION_MEANING[config.action_space],
         ),
     ]
     table = "\n".join(f"| {a} | {b} | {c} |" for a, b, c in rows)

@@ -32,7 +32,7 @@ Library use at rollout::
     view.log_step(step, batch, rgb=raw_rgb, depth=raw_depth, action_chunk=chunk)
     view.close()
 
-CLI: ``python -m lerobot_attention_dp3.viz --dataset-repo-id R --dataset-root DIR --episode 0
+CLI: ``python -m lerobot_attention_dp3.tools.viz --dataset-repo-id R --dataset-root DIR --episode 0
 --checkpoint PRETRAINED_DIR --output view.rrd`` (see ``--help``).
 """
 
@@ -55,10 +55,10 @@ except ImportError as e:  # pragma: no cover - depends on the installed extras
 from lerobot.utils.constants import OBS_STATE
 from matplotlib import colormaps
 
-from .calibration import CameraCalibration, CameraIntrinsics
-from .configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
-from .geometry import FIELD_NAMES
-from .processor_attention_dp3 import DEPTH_UNITS_M, AttentionDP3ObservationProcessorStep
+from ..configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
+from ..perception.calibration import CameraCalibration, CameraIntrinsics
+from ..perception.geometry import FIELD_NAMES
+from ..processor_attention_dp3 import DEPTH_UNITS_M, AttentionDP3ObservationProcessorStep
 
 APPLICATION_ID = "lerobot_attention_dp3"
 WORLD = "world"
@@ -459,8 +459,8 @@ def _dataset_preprocessor(args: argparse.Namespace, dataset: Any):
     from lerobot.configs.types import FeatureType
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
-    from .configuration_attention_dp3 import AttentionDP3Config, DP3Config
-    from .processor_attention_dp3 import make_attention_dp3_pre_post_processors
+    from ..configuration_attention_dp3 import AttentionDP3Config, DP3Config
+    from ..processor_attention_dp3 import make_attention_dp3_pre_post_processors
 
     if args.calibration_file is None or args.workspace_min is None or args.workspace_max is None:
         raise SystemExit(
@@ -507,7 +507,8 @@ def _run_episode(dataset, frames: range, preprocessor, view: PolicyView, policy=
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m lerobot_attention_dp3.viz``: a rerun view of dataset frames as the policy sees them."""
+    """``python -m lerobot_attention_dp3.tools.viz``: a rerun view of dataset frames as the policy sees
+    them."""
     parser = argparse.ArgumentParser(
         description="Rerun view of what an Attention-DP3 / DP3 policy sees on a LeRobot dataset episode: "
         "the checkpoint's own preprocessor runs on each frame, and the policy predicts action chunks."
@@ -536,8 +537,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.output is None and not args.spawn:
         parser.error("pass --output view.rrd, --spawn, or both")
 
-    import lerobot_attention_dp3  # noqa: F401  (registers the policy types and the processor step)
     from lerobot.datasets import LeRobotDataset
+
+    import lerobot_attention_dp3  # noqa: F401  (registers the policy types and the processor step)
 
     dataset = LeRobotDataset(args.dataset_repo_id, root=args.dataset_root, episodes=[args.episode])
     frames = _parse_frames(args.frames, len(dataset))

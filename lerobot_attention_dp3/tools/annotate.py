@@ -37,7 +37,7 @@ import pyarrow.parquet as pq
 import torch
 from tqdm import tqdm
 
-from lerobot_attention_dp3.segmentation import (
+from lerobot_attention_dp3.perception.segmentation import (
     DEFAULT_DETECTOR,
     DEFAULT_SAM,
     HSV_COLORS,

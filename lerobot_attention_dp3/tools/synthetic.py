@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .calibration import CameraCalibration, CameraIntrinsics
+from ..perception.calibration import CameraCalibration, CameraIntrinsics
 
 TASK = "pick up the magenta cube"
 STATE_NAMES = ["ee_x", "ee_y", "ee_z", "unused_1", "unused_2", "gripper"]
@@ -44,10 +44,13 @@ def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 def make_calibration(width: int = 160, height: int = 120, camera: str = "front") -> CameraCalibration:
-    """The synthetic camera: colour ``width x height``, depth 4/5 of that, depth 25 mm to the colour's left."""
+    """The synthetic camera: colour ``width x height``, depth 4/5 of that, depth 25 mm to the colour's
+    left."""
     def intrinsics(w: int, h: int, fov_deg: float) -> CameraIntrinsics:
         f = 0.5 * w / np.tan(np.radians(fov_deg) / 2)
-        return CameraIntrinsics(w, h, np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]]), np.zeros(5))
+        return CameraIntrinsics(
+            w, h, np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]]), np.zeros(5)
+        )
 
     T_base_color = _look_at(np.array([0.55, 0.0, 0.45]), np.array([0.2, 0.0, 0.0]))
     T_color_depth = np.eye(4)
@@ -77,21 +80,29 @@ class Scene:
             c = np.array([rng.uniform(0.12, 0.32), rng.uniform(-0.15, 0.15), CUBE_SIZE / 2])
             if all(np.linalg.norm(c[:2] - o[:2]) > 0.06 for o in centres):
                 centres.append(c)
-        colours = [TARGET_RGB] + [DISTRACTOR_RGB[rng.integers(len(DISTRACTOR_RGB))] for _ in range(num_distractors)]
+        colours = [TARGET_RGB] + [
+            DISTRACTOR_RGB[rng.integers(len(DISTRACTOR_RGB))] for _ in range(num_distractors)
+        ]
         return cls(np.stack(centres), np.array(colours, dtype=np.uint8))
 
 
 def _raycast(scene: Scene, intr: CameraIntrinsics, T_base_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Ray-cast the scene: (H, W) z-depth in metres (0 = no hit) and (H, W) object id (-1 table/none)."""
     u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
-    rays_cam = np.stack([(u - intr.K[0, 2]) / intr.K[0, 0], (v - intr.K[1, 2]) / intr.K[1, 1], np.ones_like(u, float)], -1)
+    rays_cam = np.stack(
+        [(u - intr.K[0, 2]) / intr.K[0, 0], (v - intr.K[1, 2]) / intr.K[1, 1], np.ones_like(u, float)], -1
+    )
     R, origin = T_base_cam[:3, :3], T_base_cam[:3, 3]
     rays = rays_cam.reshape(-1, 3) @ R.T  # base-frame directions, scaled so that the camera z-component is 1
     best = np.full(rays.shape[0], np.inf)
     ids = np.full(rays.shape[0], -2)
     with np.errstate(divide="ignore", invalid="ignore"):
         t_table = -origin[2] / rays[:, 2]
-        hit = (t_table > 0) & (np.abs(origin[0] + t_table * rays[:, 0]) < 1.0) & (np.abs(origin[1] + t_table * rays[:, 1]) < 1.0)
+        hit = (
+            (t_table > 0)
+            & (np.abs(origin[0] + t_table * rays[:, 0]) < 1.0)
+            & (np.abs(origin[1] + t_table * rays[:, 1]) < 1.0)
+        )
         best = np.where(hit, t_table, best)
         ids = np.where(hit, -1, ids)
         half = CUBE_SIZE / 2
@@ -148,7 +159,11 @@ def features(calib: CameraCalibration) -> dict:
             "names": names,
             "info": {"is_depth_map": True},
         },
-        f"{cam}_mask": {"dtype": "image", "shape": (calib.color.height, calib.color.width, 3), "names": names},
+        f"{cam}_mask": {
+            "dtype": "image",
+            "shape": (calib.color.height, calib.color.width, 3),
+            "names": names,
+        },
         "observation.state": {"dtype": "float32", "shape": (6,), "names": STATE_NAMES},
         "action": {"dtype": "float32", "shape": (6,), "names": STATE_NAMES},
     }
@@ -164,7 +179,8 @@ def make_dataset(
     height: int = 120,
     seed: int = 0,
 ) -> Path:
-    """Write a synthetic dataset to ``root`` (must not exist) and its calibration to ``root/calibration.json``.
+    """Write a synthetic dataset to ``root`` (must not exist) and its calibration to
+    ``root/calibration.json``.
 
     The dataset is built in ``root.partial`` and renamed when complete, so an interrupted run leaves no
     half-written dataset under ``root``. Returns ``root``.
@@ -177,7 +193,9 @@ def make_dataset(
     partial = root.with_name(root.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
     calib = make_calibration(width, height)
-    dataset = LeRobotDataset.create(repo_id, FPS, features=features(calib), root=partial, robot_type="synthetic", use_videos=False)
+    dataset = LeRobotDataset.create(
+        repo_id, FPS, features=features(calib), root=partial, robot_type="synthetic", use_videos=False
+    )
     rng = np.random.default_rng(seed)
     cam = f"observation.images.{calib.camera}"
     for _ in tqdm(range(num_episodes), desc="synthetic episodes", unit="episode"):

@@ -36,6 +36,16 @@ SCHEMA = "lerobot_attention_dp3.calibration/1"
 _RIGID_TOL = 1e-4
 
 
+def rigid_inverse(T: np.ndarray) -> np.ndarray:
+    """Rigid inverse of a (4, 4) transform: ``T_a_b`` -> ``T_b_a`` (rotation transposed, no general
+    inverse)."""
+    R, t = T[:3, :3], T[:3, 3]
+    inv = np.eye(4)
+    inv[:3, :3] = R.T
+    inv[:3, 3] = -R.T @ t
+    return inv
+
+
 class CalibrationError(ValueError):
     """A calibration file or dict is missing, malformed or physically impossible."""
 
@@ -59,7 +69,9 @@ def _matrix(value: Any, shape: tuple[int, ...], name: str, source: str) -> np.nd
     try:
         array = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as e:
-        raise _fail(source, f"'{name}' is not numeric ({e})", f"Write '{name}' as nested lists of numbers.")
+        raise _fail(
+            source, f"'{name}' is not numeric ({e})", f"Write '{name}' as nested lists of numbers."
+        ) from e
     if array.shape != shape:
         raise _fail(
             source,
@@ -79,12 +91,15 @@ def check_rigid_transform(T: np.ndarray, name: str, source: str = "input") -> np
     """
     T = _matrix(T, (4, 4), name, source)
     if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-        raise _fail(source, f"'{name}' last row is {T[3].tolist()}", "A rigid transform ends with [0, 0, 0, 1].")
+        raise _fail(
+            source, f"'{name}' last row is {T[3].tolist()}", "A rigid transform ends with [0, 0, 0, 1]."
+        )
     R = T[:3, :3]
     if not np.allclose(R.T @ R, np.eye(3), atol=_RIGID_TOL) or abs(np.linalg.det(R) - 1.0) > _RIGID_TOL:
         raise _fail(
             source,
-            f"'{name}' is not a rigid transform (its 3x3 block is not a rotation: det={np.linalg.det(R):.6f})",
+            f"'{name}' is not a rigid transform "
+            f"(its 3x3 block is not a rotation: det={np.linalg.det(R):.6f})",
             "Write a rotation matrix (orthonormal, det = +1) and a translation in metres; "
             "re-orthonormalise it if it was rounded.",
         )
@@ -109,14 +124,18 @@ class CameraIntrinsics:
     @classmethod
     def from_dict(cls, d: Any, name: str, source: str = "input") -> CameraIntrinsics:
         if not isinstance(d, dict):
-            raise _fail(source, f"'{name}' must be an object", f"Write '{name}' as {{'width', 'height', 'K'}}.")
+            raise _fail(
+                source, f"'{name}' must be an object", f"Write '{name}' as {{'width', 'height', 'K'}}."
+            )
         for key in ("width", "height", "K"):
             if key not in d:
                 raise _fail(source, f"'{name}.{key}' is missing", f"Add '{name}.{key}'.")
         width, height = d["width"], d["height"]
         if not (isinstance(width, int) and isinstance(height, int)) or width <= 0 or height <= 0:
             raise _fail(
-                source, f"'{name}' size {width}x{height} is invalid", "Width and height are positive integers."
+                source,
+                f"'{name}' size {width}x{height} is invalid",
+                "Width and height are positive integers.",
             )
         K = _matrix(d["K"], (3, 3), f"{name}.K", source)
         if K[0, 0] <= 0 or K[1, 1] <= 0:
@@ -126,7 +145,9 @@ class CameraIntrinsics:
                 "fx and fy are positive pixel focal lengths; recalibrate the camera.",
             )
         if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0.0:
-            raise _fail(source, f"'{name}.K' is not a camera matrix", "Its last row is [0, 0, 1] and K[1][0] = 0.")
+            raise _fail(
+                source, f"'{name}.K' is not a camera matrix", "Its last row is [0, 0, 1] and K[1][0] = 0."
+            )
         dist = np.zeros(5) if d.get("dist") is None else _matrix(d["dist"], (5,), f"{name}.dist", source)
         return cls(width=width, height=height, K=K, dist=dist)
 
@@ -161,33 +182,36 @@ class CameraCalibration:
     @property
     def T_color_base(self) -> np.ndarray:
         """(4, 4) robot base frame -> colour-camera frame, metres (rigid inverse of ``T_base_color``)."""
-        R, t = self.T_base_color[:3, :3], self.T_base_color[:3, 3]
-        inv = np.eye(4)
-        inv[:3, :3] = R.T
-        inv[:3, 3] = -R.T @ t
-        return inv
+        return rigid_inverse(self.T_base_color)
 
     @classmethod
     def from_dict(cls, d: Any, source: str = "input") -> CameraCalibration:
         """Validate and build a calibration from its JSON dict; errors name the field and the fix."""
         if not isinstance(d, dict):
-            raise _fail(source, "is not a JSON object", f"Write a calibration file with \"schema\": \"{SCHEMA}\".")
+            raise _fail(
+                source, "is not a JSON object", f"Write a calibration file with \"schema\": \"{SCHEMA}\"."
+            )
         if d.get("schema") != SCHEMA:
             raise _fail(
                 source, f"schema is {d.get('schema')!r}, expected {SCHEMA!r}", "Set the 'schema' field."
             )
         for key in ("camera", "color", "depth", "T_color_depth", "T_base_color"):
             if key not in d:
-                raise _fail(source, f"'{key}' is missing", f"Add '{key}' (see the calibration format in the README).")
+                raise _fail(
+                    source, f"'{key}' is missing", f"Add '{key}' (see the calibration format in the README)."
+                )
         if not isinstance(d["camera"], str) or not d["camera"]:
-            raise _fail(source, "'camera' must be a non-empty string", "Use the LeRobot camera name, e.g. 'front'.")
+            raise _fail(
+                source, "'camera' must be a non-empty string", "Use the LeRobot camera name, e.g. 'front'."
+            )
         depth = d["depth"]
         unit = depth.get("unit_m") if isinstance(depth, dict) else None
         if not isinstance(unit, (int, float)) or isinstance(unit, bool) or not np.isfinite(unit) or unit <= 0:
             raise _fail(
                 source,
                 f"'depth.unit_m' is {unit!r}",
-                "Set it to the metres per raw depth unit (0.001 for most RealSense cameras, 0.0001 for a D405).",
+                "Set it to the metres per raw depth unit (0.001 for most RealSense cameras, "
+                "0.0001 for a D405).",
             )
         return cls(
             camera=d["camera"],

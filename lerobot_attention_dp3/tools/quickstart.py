@@ -20,7 +20,9 @@ WORKSPACE_MIN = [0.0, -0.3, 0.002]
 WORKSPACE_MAX = [0.45, 0.3, 0.3]
 
 
-def train_command(policy_type: str, dataset: Path, output: Path, steps: int, batch_size: int, preset: str) -> list[str]:
+def train_command(
+    policy_type: str, dataset: Path, output: Path, steps: int, batch_size: int, preset: str
+) -> list[str]:
     """The ``lerobot-train`` invocation for the synthetic dataset (printed so users can copy it)."""
     return [
         sys.executable, "-m", "lerobot.scripts.lerobot_train",
@@ -45,10 +47,12 @@ def train_command(policy_type: str, dataset: Path, output: Path, steps: int, bat
 
 
 def query_checkpoint(checkpoint: Path, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Load a checkpoint like ``lerobot-rollout`` does and act on a new scene; returns (action, expert action)."""
-    import lerobot_attention_dp3  # noqa: F401  (registers the policy types and the processor step)
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    """Load a checkpoint like ``lerobot-rollout`` does and act on a new scene; returns (action, expert
+    action)."""
     from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    import lerobot_attention_dp3  # noqa: F401  (registers the policy types and the processor step)
 
     from .synthetic import Scene, expert_episode, make_calibration, render
 
@@ -63,7 +67,9 @@ def query_checkpoint(checkpoint: Path, seed: int) -> tuple[np.ndarray, np.ndarra
     cam = f"observation.images.{calib.camera}"
     observation = {
         cam: torch.from_numpy(frame["rgb"]).permute(2, 0, 1)[None].float() / 255,
-        f"{cam}_depth": torch.from_numpy(frame["depth"].astype(np.int32)).to(torch.uint16).permute(2, 0, 1)[None],
+        f"{cam}_depth": (
+            torch.from_numpy(frame["depth"].astype(np.int32)).to(torch.uint16).permute(2, 0, 1)[None]
+        ),
         f"{cam}_mask": torch.from_numpy(frame["mask"]).permute(2, 0, 1)[None].float() / 255,
         "observation.state": torch.from_numpy(states[0])[None],
         "task": ["pick up the magenta cube"],
@@ -93,7 +99,10 @@ def main(argv: list[str] | None = None) -> None:
     run = output / f"train_{args.policy_type}"
     shutil.rmtree(run, ignore_errors=True)
     command = train_command(args.policy_type, dataset, run, args.steps, args.batch_size, args.unet_preset)
-    print("Training with:\n  " + " ".join(command[2:]).replace("lerobot.scripts.lerobot_train", "lerobot-train"))
+    print(
+        "Training with:\n  "
+        + " ".join(command[2:]).replace("lerobot.scripts.lerobot_train", "lerobot-train")
+    )
     subprocess.run(command, check=True)
     checkpoint = run / "checkpoints" / "last" / "pretrained_model"
     action, expert = query_checkpoint(checkpoint, seed=12345)

@@ -15,7 +15,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-FIELD_NAMES = ("targetness", "saliency", "backgroundness")
+# The tri-field channels, in the order of the last axis of every (N, 3) fields tensor: the paper's
+# symbol and the name the viewer shows.
+FIELDS = {"T": "targetness", "I": "saliency", "B": "backgroundness"}
+FIELD_NAMES = tuple(FIELDS.values())
+FIELD_CHANNELS = {symbol: channel for channel, symbol in enumerate(FIELDS)}
 
 
 def depth_to_metres(depth: Tensor, unit_m: float, max_range_m: float) -> Tensor:
@@ -146,7 +150,9 @@ def farthest_point_sample_batched(points: Tensor, lengths: Tensor, num_samples: 
     return indices
 
 
-def project_points(points_cam: Tensor, K: Tensor, dist: Tensor, width: int, height: int) -> tuple[Tensor, Tensor]:
+def project_points(
+    points_cam: Tensor, K: Tensor, dist: Tensor, width: int, height: int
+) -> tuple[Tensor, Tensor]:
     """Project points into a pinhole camera with OpenCV's 5-coefficient distortion, nearest pixel.
 
     Written in torch (rather than ``cv2.projectPoints``, numpy-only) so it runs batched on the policy's
@@ -174,7 +180,9 @@ def project_points(points_cam: Tensor, K: Tensor, dist: Tensor, width: int, heig
     yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
     u = torch.round(K[0, 0] * xd + K[0, 1] * yd + K[0, 2])
     v = torch.round(K[1, 1] * yd + K[1, 2])
-    visible = in_front & torch.isfinite(u) & torch.isfinite(v) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    visible = (
+        in_front & torch.isfinite(u) & torch.isfinite(v) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    )
     uv = torch.stack([u.clamp(0, width - 1), v.clamp(0, height - 1)], dim=-1).nan_to_num(0).long()
     return uv, visible
 
@@ -208,7 +216,8 @@ def mask_distance_field(mask: np.ndarray) -> np.ndarray:
 
 
 def lookup(image: Tensor, uv: Tensor, visible: Tensor) -> Tensor:
-    """Nearest-pixel lookup: ``image[v, u]`` for (..., N, 2) ``uv`` in an (H, W) image, 0 where not visible."""
+    """Nearest-pixel lookup: ``image[v, u]`` for (..., N, 2) ``uv`` in an (H, W) image, 0 where not
+    visible."""
     values = image[uv[..., 1], uv[..., 0]]
     return torch.where(visible, values, torch.zeros_like(values))
 

@@ -3,7 +3,8 @@
 Two registered processor steps, saved in the checkpoint with their limits, share one
 :class:`SafetyChannel` (found by the ``channel`` id both steps store)::
 
-    preprocessor:  rename -> attention_dp3_observation_guard -> batch -> device -> segmentation -> points -> normalizer
+    preprocessor:  rename -> attention_dp3_observation_guard -> batch -> device -> segmentation -> points
+                   -> normalizer
     postprocessor: unnormalizer -> device(cpu) -> attention_dp3_action_safety
 
 ``lerobot-rollout`` (sync inference, the only engine these policies support) runs, every control tick,
@@ -36,7 +37,7 @@ What happens in each case (all at rollout; training batches, which carry an acti
   than 500 ms) before any step of ours can act; the loop ends, LeRobot returns the arm to its start pose
   (``--return_to_initial_position``, skipped if the camera is unreadable) and disconnects, which
   releases torque (``disable_torque_on_disconnect``, default true). To hold instead of ending the
-  rollout, use ``attention-dp3-rollout`` (:mod:`lerobot_attention_dp3.rollout`), the same command with
+  rollout, use ``attention-dp3-rollout`` (:mod:`lerobot_attention_dp3.robot.rollout`), the same command with
   a thin wrapper that turns these exceptions into holds.
 - **Fault on the very first tick** (no earlier good observation to hold with): the guard raises
   :class:`UnsafeObservationError`, LeRobot ends the rollout before any command reaches the motors.
@@ -127,7 +128,8 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
     def __post_init__(self):
         if self.max_repeated_depth_frames < 0:
             raise ValueError(
-                f"max_repeated_depth_frames={self.max_repeated_depth_frames}: give a tick count >= 0 (0 disables)."
+                f"max_repeated_depth_frames={self.max_repeated_depth_frames}: give a tick count >= 0 "
+                "(0 disables)."
             )
         if not 0.0 <= self.min_valid_depth_fraction < 1.0:
             raise ValueError(
@@ -184,14 +186,16 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
             return observation  # a training / offline batch
         if OBS_STATE not in observation:
             raise KeyError(
-                f"The observation has no '{OBS_STATE}' (keys: {sorted(observation)}); the safety guard needs the "
-                "robot's joint positions. Use a robot whose joints LeRobot reads as '<motor>.pos'."
+                f"The observation has no '{OBS_STATE}' (keys: {sorted(observation)}); the safety guard "
+                "needs the robot's joint positions. Use a robot whose joints LeRobot reads as '<motor>.pos'."
             )
         faults = []
         state = torch.as_tensor(observation[OBS_STATE])
         safety_channel(self.channel).measured_now = bool(torch.isfinite(state).all())
         if safety_channel(self.channel).measured_now:
-            safety_channel(self.channel).measured = state.reshape(-1, state.shape[-1])[0].detach().float().cpu()
+            safety_channel(self.channel).measured = (
+                state.reshape(-1, state.shape[-1])[0].detach().float().cpu()
+            )
             self._good[OBS_STATE] = state
         else:
             faults.append((f"non-finite '{OBS_STATE}' {state.tolist()}", [OBS_STATE]))
@@ -214,8 +218,8 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
         missing = [k for _, keys in faults for k in keys if k not in self._good and k != self.rgb_key]
         if missing or channel.measured is None:
             raise UnsafeObservationError(
-                f"{reason}, and no earlier good observation to hold with. Check the robot's motors and camera "
-                f"'{self.camera}' (use_depth=true) before starting the rollout."
+                f"{reason}, and no earlier good observation to hold with. Check the robot's motors and "
+                f"camera '{self.camera}' (use_depth=true) before starting the rollout."
             )
         for _, keys in faults:
             for key in keys:
@@ -283,7 +287,8 @@ class AttentionDP3ActionSafetyStep(PolicyActionProcessorStep):
     def action(self, action: PolicyAction) -> PolicyAction:
         if action.shape[-1] != len(self.max_delta):
             raise ValueError(
-                f"The action has {action.shape[-1]} dimensions but the safety limits have {len(self.max_delta)}. "
+                f"The action has {action.shape[-1]} dimensions but the safety limits have "
+                f"{len(self.max_delta)}. "
                 "Retune them for this policy with attention-dp3-safety --checkpoint <pretrained_model>."
             )
         if action.ndim == 3:
@@ -291,13 +296,20 @@ class AttentionDP3ActionSafetyStep(PolicyActionProcessorStep):
             return torch.stack([self.action(action[:, t]) for t in range(action.shape[1])], dim=1)
         if action.ndim != 2:
             raise ValueError(
-                f"attention_dp3_action_safety takes (B, A) actions or (B, T, A) chunks; got {tuple(action.shape)}."
+                "attention_dp3_action_safety takes (B, A) actions or (B, T, A) chunks; "
+                f"got {tuple(action.shape)}."
             )
         channel = safety_channel(self.channel)
-        measured = channel.measured if channel.measured is not None and channel.measured.numel() == action.shape[-1] else None
+        measured = (
+            channel.measured
+            if channel.measured is not None and channel.measured.numel() == action.shape[-1]
+            else None
+        )
         target = action.detach().float().cpu().clone()
         finite = torch.isfinite(target).all(dim=-1)
-        hold_reason = channel.hold_reason or (None if bool(finite.all()) else "non-finite action from the policy")
+        hold_reason = channel.hold_reason or (
+            None if bool(finite.all()) else "non-finite action from the policy"
+        )
         if hold_reason is not None:
             # Where the arm is: this tick's reading, else where it was last sent, else the last reading.
             hold = measured if channel.measured_now or self._last is None else self._last
@@ -334,7 +346,11 @@ def limits_from_stats(
     out = {
         "joint_min": joint_min if joint_min is not None else (lo - limit_margin * span).tolist(),
         "joint_max": joint_max if joint_max is not None else (hi + limit_margin * span).tolist(),
-        "max_delta": max_delta if max_delta is not None else (DEFAULT_MAX_DELTA_FRACTION * span).clamp_min(1e-3).tolist(),
+        "max_delta": (
+            max_delta
+            if max_delta is not None
+            else (DEFAULT_MAX_DELTA_FRACTION * span).clamp_min(1e-3).tolist()
+        ),
     }
     for name, values in out.items():
         if len(values) != lo.numel():
@@ -393,18 +409,29 @@ def add_safety_to_checkpoint(
             raise FileNotFoundError(f"{path} not found: pass the checkpoint's pretrained_model folder.")
     camera = json.loads((checkpoint / "config.json").read_text())["camera"]
     pre, post = json.loads(pre_path.read_text()), json.loads(post_path.read_text())
-    unnormalizer = next((s for s in post["steps"] if s.get("registry_name") == "unnormalizer_processor"), None)
-    if unnormalizer is None or "state_file" not in unnormalizer:
-        raise ValueError(f"{post_path} has no unnormalizer with saved statistics; pass joint_min, joint_max and max_delta.")
-    stats = load_file(checkpoint / unnormalizer["state_file"])
-    limits = limits_from_stats(stats[f"{ACTION}.min"], stats[f"{ACTION}.max"], joint_min, joint_max, limit_margin, max_delta)
-    channel = next(
-        (s["config"]["channel"] for s in pre["steps"] if s.get("registry_name") == GUARD_STEP), uuid.uuid4().hex
+    unnormalizer = next(
+        (s for s in post["steps"] if s.get("registry_name") == "unnormalizer_processor"), None
     )
-    guard = AttentionDP3ObservationGuardStep(camera, channel, max_repeated_depth_frames, min_valid_depth_fraction)
+    if unnormalizer is None or "state_file" not in unnormalizer:
+        raise ValueError(
+            f"{post_path} has no unnormalizer with saved statistics; pass joint_min, joint_max and max_delta."
+        )
+    stats = load_file(checkpoint / unnormalizer["state_file"])
+    limits = limits_from_stats(
+        stats[f"{ACTION}.min"], stats[f"{ACTION}.max"], joint_min, joint_max, limit_margin, max_delta
+    )
+    channel = next(
+        (s["config"]["channel"] for s in pre["steps"] if s.get("registry_name") == GUARD_STEP),
+        uuid.uuid4().hex,
+    )
+    guard = AttentionDP3ObservationGuardStep(
+        camera, channel, max_repeated_depth_frames, min_valid_depth_fraction
+    )
     action_step = AttentionDP3ActionSafetyStep(**limits, channel=channel)
     pre["steps"] = [s for s in pre["steps"] if s.get("registry_name") != GUARD_STEP]
-    rename_at = next(i for i, s in enumerate(pre["steps"]) if s.get("registry_name") == "rename_observations_processor")
+    rename_at = next(
+        i for i, s in enumerate(pre["steps"]) if s.get("registry_name") == "rename_observations_processor"
+    )
     pre["steps"].insert(rename_at + 1, {"registry_name": GUARD_STEP, "config": guard.get_config()})
     post["steps"] = [s for s in post["steps"] if s.get("registry_name") != ACTION_STEP]
     post["steps"].append({"registry_name": ACTION_STEP, "config": action_step.get_config()})
@@ -418,13 +445,18 @@ def _floats(text: str) -> list[float]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Add or retune the rollout safety steps of a checkpoint (in place).")
+    parser = argparse.ArgumentParser(
+        description="Add or retune the rollout safety steps of a checkpoint (in place)."
+    )
     parser.add_argument("--checkpoint", required=True, help="a pretrained_model folder")
-    parser.add_argument("--joint-min", type=_floats, help="per-joint lower limits, e.g. [-90,-100,-90,-95,-160,0]")
+    parser.add_argument("--joint-min", type=_floats,
+                        help="per-joint lower limits, e.g. [-90,-100,-90,-95,-160,0]")
     parser.add_argument("--joint-max", type=_floats, help="per-joint upper limits (degrees; gripper 0-100)")
     parser.add_argument("--limit-margin", type=float, default=DEFAULT_LIMIT_MARGIN,
-                        help="share of each joint's training range added on both sides when limits come from the data")
-    parser.add_argument("--max-delta", type=_floats, help="largest change per tick of each joint (degrees; gripper 0-100)")
+                        help="share of each joint's training range added on both sides when limits come "
+                             "from the data")
+    parser.add_argument("--max-delta", type=_floats,
+                        help="largest change per tick of each joint (degrees; gripper 0-100)")
     parser.add_argument("--max-repeated-depth-frames", type=int, default=DEFAULT_MAX_REPEATED_DEPTH_FRAMES,
                         help="identical depth frames in a row before the arm holds (0 disables)")
     parser.add_argument("--min-valid-depth-fraction", type=float, default=DEFAULT_MIN_VALID_DEPTH_FRACTION,

@@ -6,7 +6,8 @@ in the saved preprocessor steps of ``policy_preprocessor.json`` (what ``lerobot-
 to LeRobot's own steps, so ``--policy.calibration_file`` or ``--policy.mask_source`` on its command
 line would not reach ours; this command rewrites both copies consistently::
 
-    attention-dp3-configure --checkpoint outputs/x/checkpoints/last/pretrained_model --output outputs/x_robot \\
+    attention-dp3-configure --checkpoint outputs/x/checkpoints/last/pretrained_model \\
+        --output outputs/x_robot \\
         --calibration-file calibration/my_camera.json \\
         --mask-source grounded_sam2 --segmenter '{"detector": "IDEA-Research/grounding-dino-tiny",
         "sam": "facebook/sam2.1-hiera-tiny", "local_files_only": true}' --prompt "red cube"
@@ -24,9 +25,9 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from .calibration import CameraCalibration
-from .configuration_attention_dp3 import MASK_SOURCES
-from .processor_attention_dp3 import AttentionDP3SegmentationProcessorStep
+from ..configuration_attention_dp3 import MASK_SOURCES
+from ..perception.calibration import CameraCalibration
+from ..processor_attention_dp3 import AttentionDP3SegmentationProcessorStep
 
 OBSERVATION_STEP = "attention_dp3_observation_processor"
 SEGMENTATION_STEP = "attention_dp3_segmentation_processor"
@@ -56,31 +57,42 @@ def configure_checkpoint(
     steps = {s.get("registry_name"): s for s in pipeline["steps"]}
     for name in (OBSERVATION_STEP, SEGMENTATION_STEP):
         if name not in steps:
-            raise ValueError(f"{pipeline_path} has no '{name}' step: it was not written by this version of the plugin.")
+            raise ValueError(
+                f"{pipeline_path} has no '{name}' step: it was not written by this version of the plugin."
+            )
     if calibration_file is not None:
         calib = CameraCalibration.load(calibration_file)
         if calib.camera != config["camera"]:
             raise ValueError(
-                f"The calibration is for camera '{calib.camera}' but the policy reads camera '{config['camera']}'. "
-                f"Set \"camera\": \"{config['camera']}\" in the calibration file or rename the camera in LeRobot."
+                f"The calibration is for camera '{calib.camera}' but the policy reads "
+                f"camera '{config['camera']}'. "
+                f"Set \"camera\": \"{config['camera']}\" in the calibration file "
+                "or rename the camera in LeRobot."
             )
         config["calibration"] = calib.to_dict()
         config["calibration_file"] = None
         steps[OBSERVATION_STEP]["config"]["calibration"] = calib.to_dict()
         # The policy's recorded input shapes follow the camera (validate_features checks them).
         camera_key = f"observation.images.{config['camera']}"
-        for key, stream in ((camera_key, calib.color), (f"{camera_key}_mask", calib.color), (f"{camera_key}_depth", calib.depth)):
+        for key, stream in (
+            (camera_key, calib.color),
+            (f"{camera_key}_mask", calib.color),
+            (f"{camera_key}_depth", calib.depth),
+        ):
             feature = config.get("input_features", {}).get(key)
             if feature is not None:
                 feature["shape"] = [feature["shape"][0], stream.height, stream.width]
     if mask_source is not None or segmenter is not None or prompt is not None:
         if config["type"] == "dp3":
-            raise ValueError("A dp3 policy uses no mask: --mask-source, --segmenter and --prompt do not apply.")
+            raise ValueError(
+                "A dp3 policy uses no mask: --mask-source, --segmenter and --prompt do not apply."
+            )
         seg = steps[SEGMENTATION_STEP]["config"]
         for key, value in (("mask_source", mask_source), ("segmenter", segmenter), ("prompt", prompt)):
             if value is not None:
                 config[key] = seg[key] = value
-        AttentionDP3SegmentationProcessorStep(**seg)  # fail now, not on the robot, if the segmenter cannot be built
+        # Fail now, not on the robot, if the segmenter cannot be built.
+        AttentionDP3SegmentationProcessorStep(**seg)
     target = checkpoint
     if output is not None:
         target = Path(output)
@@ -98,7 +110,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--output", help="write a configured copy here instead of editing in place")
     parser.add_argument("--calibration-file", help="the new camera's calibration JSON")
     parser.add_argument("--mask-source", choices=MASK_SOURCES, help="where masks come from at rollout")
-    parser.add_argument("--segmenter", type=json.loads, help='segmenter options as JSON, e.g. \'{"color": "red"}\'')
+    parser.add_argument("--segmenter", type=json.loads,
+                        help='segmenter options as JSON, e.g. \'{"color": "red"}\'')
     parser.add_argument("--prompt", help="text prompt for grounded_sam2 (default: the task string)")
     args = parser.parse_args(argv)
     target = configure_checkpoint(

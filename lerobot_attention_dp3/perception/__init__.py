@@ -1,0 +1,1 @@
+"""What the preprocessor sees with: camera calibration, point-cloud and field geometry, target segmenters."""

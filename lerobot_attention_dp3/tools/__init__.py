@@ -1,0 +1,1 @@
+"""Command-line tools around the policy: mask annotation, synthetic data, the quickstart, the rerun viewer."""

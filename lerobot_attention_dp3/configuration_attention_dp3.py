@@ -83,9 +83,13 @@ class AttentionDP3Config(PreTrainedConfig):
         do_mask_loss_for_padding: leave the padded action steps out of the loss (LeRobot diffusion's
             option of that name). Off by default: DP3 trains on them.
 
-    Rollout safety (``rollout_safety``, for joint-position actions: action and state are the same joints):
-    actions clamped to the training range widened by ``safety_limit_margin`` and to ``safety_max_delta``
-    per tick; the arm holds on non-finite state or actions, lost or frozen depth (see ``safety.py``).
+    Rollout safety (``rollout_safety``), added where the dataset's feature names say the policy reads
+    and commands joint positions (``state_names`` equal to ``action_names``, each ``<motor>.pos``, as
+    ``lerobot-record`` names an SO-101's): actions clamped to the training range widened by
+    ``safety_limit_margin``, and to ``safety_max_speed`` (units per second) at the control rate
+    ``safety_fps``; the arm holds on non-finite state or actions, lost or frozen depth (see
+    ``robot/safety.py``). ``state_names`` and ``action_names`` are filled in from the dataset when
+    LeRobot builds the policy.
     """
 
     # Inputs / outputs
@@ -150,13 +154,20 @@ class AttentionDP3Config(PreTrainedConfig):
     clip_sample: bool = True
     clip_sample_range: float = 1.0
 
-    # Rollout safety (saved into the checkpoint's processor steps; see safety.py). Units are the
+    # The dataset's names of the state and action values (set_dataset_feature_metadata fills them in).
+    state_names: list[str] | None = None
+    action_names: list[str] | None = None
+
+    # Rollout safety (saved into the checkpoint's processor steps; see robot/safety.py). Units are the
     # dataset's (SO-101: degrees, gripper 0-100). Limits default to the training actions' range.
     rollout_safety: bool = True
     safety_joint_min: list[float] | None = None
     safety_joint_max: list[float] | None = None
     safety_limit_margin: float = 0.05
-    safety_max_delta: list[float] | None = None
+    # Fastest command per joint in units per second (default: its training range in one second), at the
+    # rollout's control rate (lerobot-rollout --fps; 30 Hz is what lerobot-record records at).
+    safety_max_speed: list[float] | None = None
+    safety_fps: float = 30.0
     safety_max_repeated_depth_frames: int = 10
     safety_min_valid_depth_fraction: float = 0.05
 
@@ -262,6 +273,8 @@ class AttentionDP3Config(PreTrainedConfig):
             raise ValueError(f"prediction_type={self.prediction_type!r}: use 'sample' (DP3) or 'epsilon'.")
         if self.inference_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"inference_dtype={self.inference_dtype!r}: use 'float32' or 'bfloat16'.")
+        if not self.safety_fps > 0:
+            raise ValueError(f"safety_fps={self.safety_fps}: give the rollout's control rate in Hz (> 0).")
         for name in ("compile_model", "fast_inference", "cpu_packed_weights"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}={getattr(self, name)!r}: use true or false.")
@@ -295,6 +308,23 @@ class AttentionDP3Config(PreTrainedConfig):
     @property
     def rgb_key(self) -> str:
         return f"observation.images.{self.camera}"
+
+    def set_dataset_feature_metadata(self, features: dict[str, dict]) -> None:
+        """Record the dataset's state and action names (LeRobot's ``make_policy`` calls this with
+        ``dataset.meta.features``); they decide whether the rollout safety steps apply."""
+        for key, attr in ((OBS_STATE, "state_names"), (ACTION, "action_names")):
+            names = features.get(key, {}).get("names")
+            if isinstance(names, dict):  # older LeRobot datasets: {"motors": [...]}
+                names = next(iter(names.values()), None)
+            if names is not None:
+                setattr(self, attr, [str(n) for n in names])
+
+    @property
+    def commands_joint_positions(self) -> bool:
+        """Whether the policy reads and commands the same joint positions (``<motor>.pos`` names), the
+        case the rollout safety steps are for; False where the names are unknown."""
+        names = self.action_names
+        return bool(names) and names == self.state_names and all(n.endswith(".pos") for n in names)
 
     def validate_features(self) -> None:
         """Check the dataset / environment features against what the policy needs."""

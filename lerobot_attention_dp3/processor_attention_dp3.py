@@ -498,13 +498,18 @@ def make_attention_dp3_pre_post_processors(
         use_mask=config.uses_attention,
         cache_frames=config.point_cloud_cache_frames,
     )
-    # Rollout safety needs joint-position actions: "hold" sends the measured joint positions.
+    # Rollout safety needs joint-position actions ("hold" sends the measured joint positions): the
+    # dataset's feature names say so, not the shapes (a 6-d end-effector action has a 6-d state too).
     guard, action_safety = None, None
-    state, action = config.robot_state_feature, config.action_feature
-    if config.rollout_safety and state is not None and action is not None and state.shape == action.shape:
+    if config.rollout_safety and config.commands_joint_positions:
         from .robot.safety import make_safety_steps
 
         guard, action_safety = make_safety_steps(config, dataset_stats)
+    elif config.rollout_safety and dataset_stats is not None and config.action_names is None:
+        logger.warning(
+            "rollout_safety: the action and state names are unknown (the config was not built from a "
+            "dataset), so no safety steps were added; add them to the checkpoint with attention-dp3-safety."
+        )
     return make_policy_processor_pipelines(
         input_steps=[
             steps.rename_observations,

@@ -25,7 +25,6 @@ from unittest.mock import MagicMock, patch
 
 import numpy as np
 import pytest
-import torch
 from safetensors.torch import load_file
 
 import lerobot_attention_dp3  # noqa: F401  (registers the policy and its steps)
@@ -85,7 +84,9 @@ def checkpoint(synthetic_dataset, tmp_path_factory) -> Path:
 def safety_limits(checkpoint: Path) -> dict[str, np.ndarray]:
     post = json.loads((checkpoint / "policy_postprocessor.json").read_text())
     config = next(s["config"] for s in post["steps"] if s["registry_name"] == ACTION_STEP)
-    return {k: np.array(config[k]) for k in ("joint_min", "joint_max", "max_delta")}
+    limits = {k: np.array(config[k]) for k in ("joint_min", "joint_max", "max_speed")}
+    limits["max_step"] = limits["max_speed"] / config["fps"]
+    return limits
 
 
 class FakeBus:
@@ -286,8 +287,8 @@ def assert_safe(goals: list[dict[str, float]], limits: dict[str, np.ndarray], st
         assert (
             (values >= limits["joint_min"] - 1e-6).all() and (values <= limits["joint_max"] + 1e-6).all()
         ), f"goal {i} {values} outside [{limits['joint_min']}, {limits['joint_max']}]"
-        assert (np.abs(values - previous) <= limits["max_delta"] + 1e-6).all(), (
-            f"goal {i} moves {np.abs(values - previous)} > max_delta {limits['max_delta']}"
+        assert (np.abs(values - previous) <= limits["max_step"] + 1e-6).all(), (
+            f"goal {i} moves {np.abs(values - previous)} > max_speed / fps {limits['max_step']}"
         )
         previous = values
 
@@ -300,13 +301,14 @@ def test_checkpoint_has_the_safety_steps(checkpoint):
     assert [s["registry_name"] for s in post["steps"]][-1] == ACTION_STEP
     assert pre["steps"][1]["config"]["channel"] == post["steps"][-1]["config"]["channel"]
     limits = safety_limits(checkpoint)
-    # From the checkpoint's action statistics: range widened by 5 % each side, 10 % of the range per tick.
+    # From the checkpoint's action statistics: range widened by 5 % each side, the range per second at 30 Hz.
     unnormalizer = next(s for s in post["steps"] if s["registry_name"] == "unnormalizer_processor")
     stats = load_file(checkpoint / unnormalizer["state_file"])
     lo, hi = stats["action.min"].numpy(), stats["action.max"].numpy()
     np.testing.assert_allclose(limits["joint_min"], lo - 0.05 * (hi - lo), atol=1e-6)
     np.testing.assert_allclose(limits["joint_max"], hi + 0.05 * (hi - lo), atol=1e-6)
-    np.testing.assert_allclose(limits["max_delta"], np.maximum(0.1 * (hi - lo), 1e-3), atol=1e-6)
+    np.testing.assert_allclose(limits["max_speed"], np.maximum(hi - lo, 1e-3), atol=1e-6)
+    np.testing.assert_allclose(limits["max_step"], np.maximum(hi - lo, 1e-3) / 30, atol=1e-6)
     assert limits["joint_min"][5] == pytest.approx(-0.05) and limits["joint_max"][5] == pytest.approx(1.05)
 
 
@@ -458,18 +460,3 @@ def test_rollout_command_runs_the_arm_and_releases_torque(entry, checkpoint, har
     assert_safe(goals[:policy_ticks], safety_limits(checkpoint), bus.start)
     np.testing.assert_allclose(as_array(goals[-1]), bus.start, atol=1e-6)
     bus.mock.disconnect.assert_called_once_with(True)
-
-
-def test_action_step_clamps_and_holds_on_non_finite_actions():
-    from lerobot_attention_dp3.robot.safety import AttentionDP3ActionSafetyStep, safety_channel
-
-    step = AttentionDP3ActionSafetyStep([-90.0, 0.0], [90.0, 100.0], [5.0, 10.0], channel="unit_test")
-    channel = safety_channel("unit_test")
-    channel.measured, channel.measured_now, channel.hold_reason = torch.tensor([10.0, 50.0]), True, None
-    first = step.action(torch.tensor([[200.0, 55.0]]))  # beyond the limit and the per-tick step
-    torch.testing.assert_close(first, torch.tensor([[15.0, 55.0]]))
-    held = step.action(torch.tensor([[math.nan, 60.0]]))  # non-finite: hold at the measured position
-    torch.testing.assert_close(held, torch.tensor([[10.0, 50.0]]))
-    assert step.holds == 1 and step.clamped == 1
-    with pytest.raises(ValueError, match="one value per action dimension"):
-        AttentionDP3ActionSafetyStep([0.0], [1.0, 2.0], [1.0], channel="unit_test")

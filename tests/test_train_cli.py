@@ -24,6 +24,8 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
+from lerobot_attention_dp3.tools.synthetic import STATE_NAMES
+
 pytestmark = pytest.mark.slow
 
 BIN = Path(sys.executable).parent
@@ -230,6 +232,10 @@ def check_checkpoint(pretrained: Path, policy_type: str, calibration: dict) -> d
     assert [k for k in weights if not k.startswith("model.")] == []
     loaded_config = PreTrainedConfig.from_pretrained(pretrained)
     assert loaded_config.type == policy_type and loaded_config.calibration_file is None
+    # The dataset's names came with the config. The synthetic state and action are end-effector values
+    # (ee_x, ...), not joint positions, so no rollout safety steps are added below (tests/test_safety.py).
+    assert loaded_config.action_names == loaded_config.state_names == STATE_NAMES
+    assert not loaded_config.commands_joint_positions
     expected = {"model." + k: v.shape for k, v in AttentionDP3Model(loaded_config).state_dict().items()}
     assert {k: v.shape for k, v in weights.items()} == expected
     assert {k: v.shape for k, v in live.items()} == expected
@@ -247,14 +253,13 @@ def check_checkpoint(pretrained: Path, policy_type: str, calibration: dict) -> d
     names = [step["registry_name"] for step in pre["steps"]]
     assert names == [
         "rename_observations_processor",
-        "attention_dp3_observation_guard",
         "to_batch_processor",
         "device_processor",
         "attention_dp3_segmentation_processor",
         "attention_dp3_observation_processor",
         "normalizer_processor",
     ], names
-    assert pre["steps"][4]["config"]["mask_source"] == "observation"
+    assert pre["steps"][3]["config"]["mask_source"] == "observation"
     step_config = pre["steps"][names.index("attention_dp3_observation_processor")]["config"]
     assert step_config["use_mask"] is (policy_type == "attention_dp3")
     assert step_config.get("calibration_file") is None
@@ -268,7 +273,6 @@ def check_checkpoint(pretrained: Path, policy_type: str, calibration: dict) -> d
     assert [step["registry_name"] for step in post["steps"]] == [
         "unnormalizer_processor",
         "device_processor",
-        "attention_dp3_action_safety",
     ]
     return weights
 

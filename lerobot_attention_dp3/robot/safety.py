@@ -1,7 +1,8 @@
 """Safety steps for running ``attention_dp3`` / ``dp3`` on a real arm with the stock ``lerobot-rollout``.
 
 Two registered processor steps, saved in the checkpoint with their limits, share one
-:class:`SafetyChannel` (found by the ``channel`` id both steps store)::
+:class:`SafetyChannel`: the guard of a pipeline and the action step built after it (or before it) with
+the same ``channel`` id pair up, so two loads of one checkpoint keep separate state::
 
     preprocessor:  rename -> attention_dp3_observation_guard -> batch -> device -> segmentation -> points
                    -> normalizer
@@ -20,10 +21,12 @@ joints (``use_degrees=true``, LeRobot's default) and 0-100 for the gripper, in m
 What happens in each case (all at rollout; training batches, which carry an action, pass untouched):
 
 - **Every action** is clamped to ``[joint_min, joint_max]`` (default: the training actions' min / max
-  widened by ``limit_margin`` of each joint's range), then to within ``max_delta`` per tick of the
-  previous command (of the measured position before the first command). So no command leaves the
-  joint limits seen in training, and none jumps by more than ``max_delta`` (default: 10 % of each
-  joint's training range per tick), whatever the policy outputs.
+  widened by ``limit_margin`` of each joint's range), then to within ``max_speed / fps`` of the previous
+  command (of the measured position before the first command), row by row of a batch. ``max_speed`` is
+  in action units per second (degrees per second, gripper percent per second; default: each joint's
+  whole training range in one second) and ``fps`` the control rate (``lerobot-rollout --fps``; 30, the
+  rate ``lerobot-record`` records at, by default). So no command leaves the joint limits seen in
+  training, and none moves a joint faster than ``max_speed``, whatever the policy outputs.
 - **Non-finite action** (NaN / inf from the model): the arm holds (see below), counted in ``holds``.
 - **Non-finite state** (a motor read gone wrong): the guard substitutes the last finite state for the
   policy and the arm holds where it was last sent.
@@ -47,7 +50,7 @@ reading is not finite, the last finite reading before any command), rate-limited
 the arm stops where it is; the policy keeps its observation history (the substituted frames) and
 the action chunk in flight continues, rate-limited, once the fault clears.
 
-``attention-dp3-safety --checkpoint DIR [--max-delta ...]`` adds or retunes the steps in a saved
+``attention-dp3-safety --checkpoint DIR [--max-speed ... --fps 30]`` adds or retunes the steps in a saved
 checkpoint (limits are read from the checkpoint's own action statistics).
 """
 
@@ -58,6 +61,7 @@ import hashlib
 import json
 import logging
 import uuid
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -80,7 +84,9 @@ logger = logging.getLogger(__name__)
 GUARD_STEP = "attention_dp3_observation_guard"
 ACTION_STEP = "attention_dp3_action_safety"
 DEFAULT_LIMIT_MARGIN = 0.05
-DEFAULT_MAX_DELTA_FRACTION = 0.1
+# Default speed limit: this share of each joint's training range per second.
+DEFAULT_RANGE_PER_SECOND = 1.0
+DEFAULT_FPS = 30.0
 DEFAULT_MAX_REPEATED_DEPTH_FRAMES = 10
 DEFAULT_MIN_VALID_DEPTH_FRACTION = 0.05
 
@@ -93,21 +99,36 @@ class UnsafeObservationError(ValueError):
 class SafetyChannel:
     """What the guard tells the action step about the current tick.
 
-    ``hold_reason`` is ``None`` on a good tick; ``measured`` is the last finite ``observation.state``
-    (1-d, action units) and ``measured_now`` whether it was read on this tick.
+    ``hold_reason`` is ``None`` on a good tick; ``measured`` ``(B, S)`` holds each row's last finite
+    ``observation.state`` (action units) and ``measured_now`` ``(B,)`` whether that row was read on
+    this tick.
     """
 
     hold_reason: str | None = None
     measured: Tensor | None = None
-    measured_now: bool = False
+    measured_now: Tensor | None = None
 
 
-_CHANNELS: dict[str, SafetyChannel] = {}
+# Channels opened by one step of a pair and not yet joined by the other, by role and channel id.
+_WAITING: dict[str, dict[str, deque[SafetyChannel]]] = {
+    "guard": defaultdict(deque), "action": defaultdict(deque)
+}
 
 
-def safety_channel(channel: str) -> SafetyChannel:
-    """The process-wide channel shared by the two steps that store this ``channel`` id."""
-    return _CHANNELS.setdefault(channel, SafetyChannel())
+def pair_channel(channel: str, role: str) -> SafetyChannel:
+    """The :class:`SafetyChannel` of a new step (``role``: ``"guard"`` or ``"action"``) with id ``channel``.
+
+    The first step of a pair opens a channel, the next step of the other role with the same id joins
+    it: loading a checkpoint builds its guard and its action step one after the other, so each load
+    gets its own channel even though every load stores the same id.
+    """
+    other = "action" if role == "guard" else "guard"
+    waiting = _WAITING[other][channel]
+    if waiting:
+        return waiting.popleft()
+    opened = SafetyChannel()
+    _WAITING[role][channel].append(opened)
+    return opened
 
 
 @dataclass
@@ -137,6 +158,7 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
             )
         self.depth_key = f"observation.images.{self.camera}_depth"
         self.rgb_key = f"observation.images.{self.camera}"
+        self.shared = pair_channel(self.channel, "guard")
         self.holds = 0
         self.last_reason: str | None = None
         self.reset()
@@ -158,8 +180,9 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
         self._good: dict[str, Any] = {}
         self._depth_digest: bytes | None = None
         self._repeats = 0
-        safety_channel(self.channel).hold_reason = None
-        safety_channel(self.channel).measured = None
+        self.shared.hold_reason = None
+        self.shared.measured = None
+        self.shared.measured_now = None
 
     def _depth_fault(self, depth: Tensor) -> str | None:
         depth_f = depth.float()
@@ -190,12 +213,16 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
                 "needs the robot's joint positions. Use a robot whose joints LeRobot reads as '<motor>.pos'."
             )
         faults = []
+        channel = self.shared
         state = torch.as_tensor(observation[OBS_STATE])
-        safety_channel(self.channel).measured_now = bool(torch.isfinite(state).all())
-        if safety_channel(self.channel).measured_now:
-            safety_channel(self.channel).measured = (
-                state.reshape(-1, state.shape[-1])[0].detach().float().cpu()
-            )
+        rows = state.reshape(-1, state.shape[-1]).detach().float().cpu()  # (B, S)
+        finite = torch.isfinite(rows).all(dim=-1)
+        if channel.measured is None or channel.measured.shape != rows.shape:
+            channel.measured = torch.where(finite[:, None], rows, torch.nan)
+        else:
+            channel.measured = torch.where(finite[:, None], rows, channel.measured)
+        channel.measured_now = finite
+        if bool(finite.all()):
             self._good[OBS_STATE] = state
         else:
             faults.append((f"non-finite '{OBS_STATE}' {state.tolist()}", [OBS_STATE]))
@@ -210,13 +237,12 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
                     self._good[self.rgb_key] = observation[self.rgb_key]
             else:
                 faults.append((reason, [self.depth_key, self.rgb_key]))
-        channel = safety_channel(self.channel)
         if not faults:
             channel.hold_reason = None
             return observation
         reason = "; ".join(r for r, _ in faults)
         missing = [k for _, keys in faults for k in keys if k not in self._good and k != self.rgb_key]
-        if missing or channel.measured is None:
+        if missing or not bool(torch.isfinite(channel.measured).all()):
             raise UnsafeObservationError(
                 f"{reason}, and no earlier good observation to hold with. Check the robot's motors and "
                 f"camera '{self.camera}' (use_depth=true) before starting the rollout."
@@ -236,43 +262,65 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
 @dataclass
 @ProcessorStepRegistry.register(name=ACTION_STEP)
 class AttentionDP3ActionSafetyStep(PolicyActionProcessorStep):
-    """Finite, in-limit, rate-limited actions; the hold position when the guard flagged the tick.
+    """Finite, in-limit, speed-limited actions; the hold position when the guard flagged the tick.
 
-    ``joint_min`` / ``joint_max`` / ``max_delta``: one value per action dimension, in action units
-    (degrees for SO-101 body joints, 0-100 for its gripper); ``max_delta`` is per control tick.
-    Input and output: ``(B, A)`` unnormalised actions (B = 1 at rollout), or ``(B, T, A)`` chunks whose
-    steps are limited in order. Counters: ``holds``,
-    ``clamped`` (ticks where a limit changed the action).
+    ``joint_min`` / ``joint_max`` / ``max_speed``: one value per action dimension, in action units
+    (degrees for SO-101 body joints, 0-100 for its gripper); ``max_speed`` per second, so each command
+    moves at most ``max_speed / fps`` from the previous one at the control rate ``fps``. Input and output:
+    ``(B, A)`` unnormalised actions, each row limited against its own previous command, or ``(B, T, A)``
+    chunks whose steps are limited in order. Counters: ``holds``, ``clamped`` (ticks where a limit
+    changed the action).
+
+    ``max_delta`` (per tick) is what checkpoints saved before ``max_speed`` hold: given alone it means
+    ``max_speed = max_delta * fps``.
     """
 
     joint_min: list[float] = field(default_factory=list)
     joint_max: list[float] = field(default_factory=list)
-    max_delta: list[float] = field(default_factory=list)
+    max_speed: list[float] = field(default_factory=list)
+    fps: float = DEFAULT_FPS
     channel: str = "attention_dp3"
+    max_delta: list[float] | None = None
 
     def __post_init__(self):
-        sizes = {len(self.joint_min), len(self.joint_max), len(self.max_delta)}
+        if not self.fps > 0:
+            raise ValueError(
+                f"fps={self.fps}: give the rollout's control rate in Hz (lerobot-rollout --fps)."
+            )
+        if self.max_delta is not None:
+            if self.max_speed:
+                raise ValueError("Give max_speed (per second) or the older max_delta (per tick), not both.")
+            self.max_speed = [float(d) * self.fps for d in self.max_delta]
+            self.max_delta = None
+        sizes = {len(self.joint_min), len(self.joint_max), len(self.max_speed)}
         if len(sizes) != 1 or 0 in sizes:
             raise ValueError(
-                f"joint_min ({len(self.joint_min)}), joint_max ({len(self.joint_max)}) and max_delta "
-                f"({len(self.max_delta)}) need one value per action dimension each."
+                f"joint_min ({len(self.joint_min)}), joint_max ({len(self.joint_max)}) and max_speed "
+                f"({len(self.max_speed)}) need one value per action dimension each."
             )
         if any(lo > hi for lo, hi in zip(self.joint_min, self.joint_max, strict=True)):
             raise ValueError(f"joint_min {self.joint_min} must not exceed joint_max {self.joint_max}.")
-        if any(not d > 0 for d in self.max_delta):
-            raise ValueError(f"max_delta {self.max_delta} must be positive (action units per tick).")
+        if any(not v > 0 for v in self.max_speed):
+            raise ValueError(f"max_speed {self.max_speed} must be positive (action units per second).")
         self._lo = torch.tensor(self.joint_min, dtype=torch.float32)
         self._hi = torch.tensor(self.joint_max, dtype=torch.float32)
-        self._delta = torch.tensor(self.max_delta, dtype=torch.float32)
+        self._step = torch.tensor(self.max_speed, dtype=torch.float32) / float(self.fps)
+        self.shared = pair_channel(self.channel, "action")
         self.holds = 0
         self.clamped = 0
         self.reset()
+
+    @property
+    def max_step(self) -> Tensor:
+        """``(A,)`` the largest change of each action dimension per tick: ``max_speed / fps``."""
+        return self._step.clone()
 
     def get_config(self) -> dict[str, Any]:
         return {
             "joint_min": list(self.joint_min),
             "joint_max": list(self.joint_max),
-            "max_delta": list(self.max_delta),
+            "max_speed": list(self.max_speed),
+            "fps": self.fps,
             "channel": self.channel,
         }
 
@@ -285,10 +333,10 @@ class AttentionDP3ActionSafetyStep(PolicyActionProcessorStep):
         self._last: Tensor | None = None
 
     def action(self, action: PolicyAction) -> PolicyAction:
-        if action.shape[-1] != len(self.max_delta):
+        if action.shape[-1] != len(self.max_speed):
             raise ValueError(
                 f"The action has {action.shape[-1]} dimensions but the safety limits have "
-                f"{len(self.max_delta)}. "
+                f"{len(self.max_speed)}. "
                 "Retune them for this policy with attention-dp3-safety --checkpoint <pretrained_model>."
             )
         if action.ndim == 3:
@@ -299,32 +347,41 @@ class AttentionDP3ActionSafetyStep(PolicyActionProcessorStep):
                 "attention_dp3_action_safety takes (B, A) actions or (B, T, A) chunks; "
                 f"got {tuple(action.shape)}."
             )
-        channel = safety_channel(self.channel)
-        measured = (
-            channel.measured
-            if channel.measured is not None and channel.measured.numel() == action.shape[-1]
-            else None
-        )
-        target = action.detach().float().cpu().clone()
-        finite = torch.isfinite(target).all(dim=-1)
-        hold_reason = channel.hold_reason or (
-            None if bool(finite.all()) else "non-finite action from the policy"
-        )
-        if hold_reason is not None:
-            # Where the arm is: this tick's reading, else where it was last sent, else the last reading.
-            hold = measured if channel.measured_now or self._last is None else self._last
-            if hold is None:
-                raise FloatingPointError(f"{hold_reason} and no measured position to hold; not sending it.")
-            target[:] = hold
+        channel = self.shared
+        target = action.detach().float().cpu().clone()  # (B, A)
+        if self._last is not None and self._last.shape != target.shape:
+            self._last = None  # another batch size: a new set of arms
+        measured = channel.measured
+        if measured is None or measured.shape != target.shape:
+            measured, measured_now = None, torch.zeros(target.shape[0], dtype=torch.bool)
+        else:
+            measured_now = channel.measured_now
+        finite = torch.isfinite(target).all(dim=-1)  # (B,)
+        hold = ~finite if channel.hold_reason is None else torch.ones_like(finite)
+        if bool(hold.any()):
+            reason = channel.hold_reason or "non-finite action from the policy"
+            # Where each arm is: this tick's reading, else where it was last sent, else the last reading.
+            if measured is None:
+                position = self._last
+            elif self._last is None:
+                position = measured
+            else:
+                position = torch.where(measured_now[:, None], measured, self._last)
+            if position is None or not bool(torch.isfinite(position[hold]).all()):
+                raise FloatingPointError(f"{reason} and no measured position to hold; not sending it.")
+            target[hold] = position[hold]
             self.holds += 1
         before = target.clone()
         target = torch.minimum(torch.maximum(target, self._lo), self._hi)
         reference = self._last if self._last is not None else measured
         if reference is not None:
-            target = torch.minimum(torch.maximum(target, reference - self._delta), reference + self._delta)
+            known = torch.isfinite(reference)
+            low = torch.where(known, reference - self._step, -torch.inf)
+            high = torch.where(known, reference + self._step, torch.inf)
+            target = torch.minimum(torch.maximum(target, low), high)
         if not torch.equal(before, target):
             self.clamped += 1
-        self._last = target[0].clone()
+        self._last = target.clone()
         return target.to(device=action.device, dtype=action.dtype)
 
 
@@ -334,22 +391,23 @@ def limits_from_stats(
     joint_min: list[float] | None = None,
     joint_max: list[float] | None = None,
     limit_margin: float = DEFAULT_LIMIT_MARGIN,
-    max_delta: list[float] | None = None,
+    max_speed: list[float] | None = None,
 ) -> dict[str, list[float]]:
-    """``joint_min`` / ``joint_max`` / ``max_delta`` for :class:`AttentionDP3ActionSafetyStep`.
+    """``joint_min`` / ``joint_max`` / ``max_speed`` for :class:`AttentionDP3ActionSafetyStep`.
 
     Explicit values win; otherwise the training actions' range ``[min, max]`` widened by ``limit_margin``
-    of the range on each side, and ``max_delta`` = 10 % of the range per tick (at least 1e-3).
+    of the range on each side, and ``max_speed`` = :data:`DEFAULT_RANGE_PER_SECOND` of the range per
+    second (at least 1e-3): at 30 Hz a joint crosses its whole training range in 30 ticks, not faster.
     """
     lo, hi = action_min.float().flatten(), action_max.float().flatten()
     span = (hi - lo).clamp_min(0.0)
     out = {
         "joint_min": joint_min if joint_min is not None else (lo - limit_margin * span).tolist(),
         "joint_max": joint_max if joint_max is not None else (hi + limit_margin * span).tolist(),
-        "max_delta": (
-            max_delta
-            if max_delta is not None
-            else (DEFAULT_MAX_DELTA_FRACTION * span).clamp_min(1e-3).tolist()
+        "max_speed": (
+            max_speed
+            if max_speed is not None
+            else (DEFAULT_RANGE_PER_SECOND * span).clamp_min(1e-3).tolist()
         ),
     }
     for name, values in out.items():
@@ -364,8 +422,8 @@ def make_safety_steps(
     """The guard and the action step for a policy ``config`` (reads its ``safety_*`` fields).
 
     The action step needs the action range: from ``dataset_stats["action"]`` (training) or from explicit
-    ``safety_joint_min`` / ``safety_joint_max`` / ``safety_max_delta``; with neither (a pipeline built
-    without stats) it is ``None``.
+    ``safety_joint_min`` / ``safety_joint_max`` / ``safety_max_speed``; with neither (a pipeline built
+    without stats) it is ``None``. Its control rate is ``safety_fps``.
     """
     channel = uuid.uuid4().hex
     guard = AttentionDP3ObservationGuardStep(
@@ -375,17 +433,17 @@ def make_safety_steps(
         min_valid_depth_fraction=config.safety_min_valid_depth_fraction,
     )
     stats = (dataset_stats or {}).get(ACTION, {})
-    explicit = [config.safety_joint_min, config.safety_joint_max, config.safety_max_delta]
+    explicit = [config.safety_joint_min, config.safety_joint_max, config.safety_max_speed]
     if "min" in stats and "max" in stats:
         limits = limits_from_stats(
             torch.as_tensor(stats["min"]), torch.as_tensor(stats["max"]), config.safety_joint_min,
-            config.safety_joint_max, config.safety_limit_margin, config.safety_max_delta,
+            config.safety_joint_max, config.safety_limit_margin, config.safety_max_speed,
         )
     elif all(v is not None for v in explicit):
-        limits = dict(zip(("joint_min", "joint_max", "max_delta"), explicit, strict=True))
+        limits = dict(zip(("joint_min", "joint_max", "max_speed"), explicit, strict=True))
     else:
         return guard, None
-    return guard, AttentionDP3ActionSafetyStep(**limits, channel=channel)
+    return guard, AttentionDP3ActionSafetyStep(**limits, fps=config.safety_fps, channel=channel)
 
 
 def add_safety_to_checkpoint(
@@ -393,7 +451,8 @@ def add_safety_to_checkpoint(
     joint_min: list[float] | None = None,
     joint_max: list[float] | None = None,
     limit_margin: float = DEFAULT_LIMIT_MARGIN,
-    max_delta: list[float] | None = None,
+    max_speed: list[float] | None = None,
+    fps: float = DEFAULT_FPS,
     max_repeated_depth_frames: int = DEFAULT_MAX_REPEATED_DEPTH_FRAMES,
     min_valid_depth_fraction: float = DEFAULT_MIN_VALID_DEPTH_FRACTION,
 ) -> dict[str, Any]:
@@ -414,11 +473,11 @@ def add_safety_to_checkpoint(
     )
     if unnormalizer is None or "state_file" not in unnormalizer:
         raise ValueError(
-            f"{post_path} has no unnormalizer with saved statistics; pass joint_min, joint_max and max_delta."
+            f"{post_path} has no unnormalizer with saved statistics; pass joint_min, joint_max and max_speed."
         )
     stats = load_file(checkpoint / unnormalizer["state_file"])
     limits = limits_from_stats(
-        stats[f"{ACTION}.min"], stats[f"{ACTION}.max"], joint_min, joint_max, limit_margin, max_delta
+        stats[f"{ACTION}.min"], stats[f"{ACTION}.max"], joint_min, joint_max, limit_margin, max_speed
     )
     channel = next(
         (s["config"]["channel"] for s in pre["steps"] if s.get("registry_name") == GUARD_STEP),
@@ -427,7 +486,7 @@ def add_safety_to_checkpoint(
     guard = AttentionDP3ObservationGuardStep(
         camera, channel, max_repeated_depth_frames, min_valid_depth_fraction
     )
-    action_step = AttentionDP3ActionSafetyStep(**limits, channel=channel)
+    action_step = AttentionDP3ActionSafetyStep(**limits, fps=fps, channel=channel)
     pre["steps"] = [s for s in pre["steps"] if s.get("registry_name") != GUARD_STEP]
     rename_at = next(
         i for i, s in enumerate(pre["steps"]) if s.get("registry_name") == "rename_observations_processor"
@@ -455,18 +514,22 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--limit-margin", type=float, default=DEFAULT_LIMIT_MARGIN,
                         help="share of each joint's training range added on both sides when limits come "
                              "from the data")
-    parser.add_argument("--max-delta", type=_floats,
-                        help="largest change per tick of each joint (degrees; gripper 0-100)")
+    parser.add_argument("--max-speed", type=_floats,
+                        help="fastest each joint may be commanded to move, per second (degrees; gripper "
+                             "0-100); default: its whole training range in one second")
+    parser.add_argument("--fps", type=float, default=DEFAULT_FPS,
+                        help="the rollout's control rate in Hz (lerobot-rollout --fps)")
     parser.add_argument("--max-repeated-depth-frames", type=int, default=DEFAULT_MAX_REPEATED_DEPTH_FRAMES,
                         help="identical depth frames in a row before the arm holds (0 disables)")
     parser.add_argument("--min-valid-depth-fraction", type=float, default=DEFAULT_MIN_VALID_DEPTH_FRACTION,
                         help="share of valid depth pixels below which a frame counts as lost")
     args = parser.parse_args(argv)
     limits = add_safety_to_checkpoint(
-        args.checkpoint, args.joint_min, args.joint_max, args.limit_margin, args.max_delta,
+        args.checkpoint, args.joint_min, args.joint_max, args.limit_margin, args.max_speed, args.fps,
         args.max_repeated_depth_frames, args.min_valid_depth_fraction,
     )
-    for name in ("joint_min", "joint_max", "max_delta"):
+    print(f"fps: {limits['fps']:g}")
+    for name in ("joint_min", "joint_max", "max_speed"):
         print(f"{name}: [{', '.join(f'{v:.4g}' for v in limits[name])}]")
 
 

@@ -356,9 +356,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--max-episode-steps", type=int, default=100, help="evaluation episode length (10 Hz)")
     p.add_argument(
         "--num-workers", type=int, default=2,
-        help="data-loading processes per training run: LeRobot decodes every image column of all 16 action "
-             "rows of a sample, so loading, not the update, bounds a CPU step (1.25 s vs 0.72 s per batch of "
-             "16 with 0 and 2 workers on 2 cores)",
+        help="data-loading processes per training run (with the dataset backport a worker decodes only the "
+             "frames the policy reads; on 2 cores, 2 workers)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")

@@ -154,9 +154,12 @@ class AttentionDP3Config(PreTrainedConfig):
     clip_sample: bool = True
     clip_sample_range: float = 1.0
 
-    # The dataset's names of the state and action values (set_dataset_feature_metadata fills them in).
+    # The dataset's names of the state and action values, and how its training masks were made
+    # (attention-dp3-annotate's record: segmenter settings, prompt, camera); set_dataset_feature_metadata
+    # fills them in.
     state_names: list[str] | None = None
     action_names: list[str] | None = None
+    mask_provenance: dict | None = None
 
     # Rollout safety (saved into the checkpoint's processor steps; see robot/safety.py). Units are the
     # dataset's (SO-101: degrees, gripper 0-100). Limits default to the training actions' range.
@@ -310,14 +313,18 @@ class AttentionDP3Config(PreTrainedConfig):
         return f"observation.images.{self.camera}"
 
     def set_dataset_feature_metadata(self, features: dict[str, dict]) -> None:
-        """Record the dataset's state and action names (LeRobot's ``make_policy`` calls this with
-        ``dataset.meta.features``); they decide whether the rollout safety steps apply."""
+        """Record the dataset's state and action names and its masks' provenance (LeRobot's
+        ``make_policy`` calls this with ``dataset.meta.features``). The names decide whether the rollout
+        safety steps apply; the provenance is the default segmenter at rollout."""
         for key, attr in ((OBS_STATE, "state_names"), (ACTION, "action_names")):
             names = features.get(key, {}).get("names")
             if isinstance(names, dict):  # older LeRobot datasets: {"motors": [...]}
                 names = next(iter(names.values()), None)
             if names is not None:
                 setattr(self, attr, [str(n) for n in names])
+        provenance = (features.get(self.mask_key, {}).get("info") or {}).get("mask_provenance")
+        if provenance is not None:
+            self.mask_provenance = dict(provenance)
 
     @property
     def commands_joint_positions(self) -> bool:

@@ -520,6 +520,15 @@ class AttentionDP3Policy(PreTrainedPolicy):
                 + (f" (trained on: {', '.join(repr(t) for t in tasks)})" if tasks else "")
                 + f"; fields {c.fields}, {c.fusion} fusion, {c.field_encoder} field encoder"
             )
+            provenance = c.mask_provenance or {}
+            if provenance.get("segmenter"):
+                options = ", ".join(f"{k}={v}" for k, v in provenance["segmenter"].items() if k != "kind")
+                prompt = provenance.get("prompt")
+                lines.append(
+                    f"- Training masks made by `{provenance['segmenter'].get('kind')}` ({options}), prompt "
+                    + (f"{prompt!r}" if prompt is not None else "the task string")
+                    + "; `attention-dp3-configure --mask-source ...` defaults to the same at rollout"
+                )
         return "\n".join(lines) + "\n"
 
 

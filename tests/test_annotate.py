@@ -11,9 +11,11 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
+from lerobot_attention_dp3 import AttentionDP3Config
 from lerobot_attention_dp3.perception.segmentation import HsvSegmenter
 from lerobot_attention_dp3.tools import annotate
 from lerobot_attention_dp3.tools.annotate import AnnotationError, annotate_dataset, main, mask_key_for
+from lerobot_attention_dp3.tools.synthetic import make_calibration
 from tests.tiny_segmenters import save_tiny_grounded_sam2
 
 H, W = 48, 64
@@ -128,11 +130,9 @@ def test_annotate_hsv_writes_mask_feature_and_keeps_everything_else(image_source
     info, source_info = (
         json.loads((root / "meta" / "info.json").read_text()) for root in (out, image_source)
     )
-    assert info["features"].pop(MASK) == {
-        "dtype": "image",
-        "shape": [H, W, 3],
-        "names": ["height", "width", "channels"],
-    }
+    mask_feature = info["features"].pop(MASK)
+    assert mask_feature.pop("info")["mask_provenance"]["segmenter"]["morph_kernel"] == 0  # checked below
+    assert mask_feature == {"dtype": "image", "shape": [H, W, 3], "names": ["height", "width", "channels"]}
     assert info == source_info
     assert result.meta.depth_keys == [DEPTH]
     assert result.meta.total_episodes == EPISODES and result.meta.total_frames == EPISODES * FRAMES
@@ -168,6 +168,13 @@ def test_annotate_hsv_writes_mask_feature_and_keeps_everything_else(image_source
     assert episodes.column(f"stats/{MASK}/max").to_pylist() == [[[[1.0]]] * 3] * EPISODES
     provenance = json.loads((out / "meta" / "mask_annotation.json").read_text())
     assert provenance["segmenter"]["kind"] == "hsv" and provenance["empty_frames"] == 0
+    # The mask feature carries the same record, which a policy config built from the dataset keeps.
+    features = json.loads((out / "meta" / "info.json").read_text())["features"]
+    record = features[MASK]["info"]["mask_provenance"]
+    assert record == {"segmenter": provenance["segmenter"], "prompt": None, "camera": "front"}
+    cfg = AttentionDP3Config(calibration=make_calibration(W, H).to_dict())
+    cfg.set_dataset_feature_metadata(features)
+    assert cfg.mask_provenance == record
 
 
 def test_annotate_resumes_after_an_interruption(image_source, tmp_path, monkeypatch):

@@ -57,3 +57,26 @@ def test_mask_source_switch_builds_the_segmenter(tmp_path):
             tmp_path / "ckpt", tmp_path / "bad", mask_source="hsv", segmenter={"color": "chartreuse"}
         )
     assert not (tmp_path / "bad").exists()
+
+
+def test_rollout_segmenter_defaults_to_how_the_training_masks_were_made(tmp_path, caplog):
+    made = {"kind": "hsv", "hue": [280.0, 320.0], "saturation": [0.3, 1.0], "value": [0.2, 1.0],
+            "morph_kernel": 3, "largest_component": True, "min_area": 0}
+    cfg = config(mask_provenance={"segmenter": made, "prompt": "purple cube", "camera": "front"})
+    policy = AttentionDP3Policy(cfg)
+    policy.save_pretrained(tmp_path / "ckpt")
+    make_attention_dp3_pre_post_processors(cfg)[0].save_pretrained(tmp_path / "ckpt")
+    assert "Training masks made by `hsv`" in policy.requirements_markdown()  # the Hub model card
+    out = configure_checkpoint(tmp_path / "ckpt", tmp_path / "same", mask_source="hsv")
+    steps = json.loads((out / "policy_preprocessor.json").read_text())["steps"]
+    (seg,) = [s["config"] for s in steps if s["registry_name"] == "attention_dp3_segmentation_processor"]
+    assert seg["segmenter"] == {k: v for k, v in made.items() if k != "kind"}
+    assert seg["prompt"] == "purple cube" and not caplog.records
+    # The same settings given explicitly (missing ones at the constructor's defaults) do not warn.
+    explicit = {k: v for k, v in made.items() if k not in ("kind", "morph_kernel", "min_area")}
+    configure_checkpoint(tmp_path / "ckpt", tmp_path / "explicit", mask_source="hsv", segmenter=explicit)
+    assert not caplog.records
+    configure_checkpoint(tmp_path / "ckpt", tmp_path / "other", mask_source="hsv", segmenter={"color": "red"},
+                         prompt="red cube")
+    assert "differs from the one that made the training masks" in caplog.text
+    assert "differs from the training masks' prompt 'purple cube'" in caplog.text

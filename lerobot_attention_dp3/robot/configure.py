@@ -20,17 +20,77 @@ only the calibration must be right for the new camera. In Python the same overri
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
+import logging
 import shutil
 from pathlib import Path
 from typing import Any
 
 from ..configuration_attention_dp3 import MASK_SOURCES
 from ..perception.calibration import CameraCalibration
+from ..perception.segmentation import HSV_COLORS, SEGMENTERS
 from ..processor_attention_dp3 import AttentionDP3SegmentationProcessorStep
 
 OBSERVATION_STEP = "attention_dp3_observation_processor"
 SEGMENTATION_STEP = "attention_dp3_segmentation_processor"
+
+logger = logging.getLogger(__name__)
+
+
+def _effective_options(kind: str, options: dict[str, Any]) -> dict[str, Any]:
+    """A segmenter's options with the constructor's defaults (and an HSV colour preset's ranges) filled in,
+    as its ``config`` would report them; nothing is built (Grounded SAM 2 would load its models)."""
+    cls = SEGMENTERS.get(kind)
+    if cls is None:
+        return dict(options)
+    signature = inspect.signature(cls.__init__)
+    effective = {name: p.default for name, p in signature.parameters.items()
+                 if p.default is not inspect.Parameter.empty}
+    effective.update(options)
+    if kind == "hsv" and effective.get("color") in HSV_COLORS:
+        for name, value in HSV_COLORS[effective["color"]].items():
+            if effective.get(name) is None:
+                effective[name] = value
+    return effective
+
+
+def _jsonable(value: Any) -> Any:
+    """``value`` as JSON would store it (tuples become lists), for comparisons with a saved record."""
+    return json.loads(json.dumps(value))
+
+
+def rollout_segmenter_defaults(
+    provenance: dict | None, mask_source: str, segmenter: dict[str, Any] | None, prompt: str | None
+) -> tuple[dict[str, Any] | None, str | None]:
+    """The segmenter options and prompt for ``mask_source`` at rollout, defaulting to how the training
+    masks were made (``provenance``, the checkpoint's ``mask_provenance``); warns where the rollout's
+    choice differs from the training masks'. Returns ``(segmenter, prompt)``."""
+    made = (provenance or {}).get("segmenter") or {}
+    kind = made.get("kind")
+    if kind is None or mask_source in ("observation", "none"):
+        return segmenter, prompt
+    trained = {k: v for k, v in made.items() if k != "kind"}
+    if kind != mask_source:
+        logger.warning(
+            "The training masks were made by the %s segmenter (%s), the rollout uses %s: the fields the "
+            "policy sees may differ from those it learned on.", kind, trained, mask_source,
+        )
+        return segmenter, prompt
+    if segmenter is None:
+        segmenter = trained
+    else:
+        given = _effective_options(kind, segmenter)
+        if any(_jsonable(given.get(k)) != _jsonable(v) for k, v in trained.items()):
+            logger.warning("Rollout segmenter %s differs from the one that made the training masks (%s).",
+                           segmenter, trained)
+    trained_prompt = provenance.get("prompt")
+    if prompt is None:
+        prompt = trained_prompt
+    elif trained_prompt is not None and prompt != trained_prompt:
+        logger.warning("Rollout prompt %r differs from the training masks' prompt %r.", prompt,
+                       trained_prompt)
+    return segmenter, prompt
 
 
 def configure_checkpoint(
@@ -88,6 +148,9 @@ def configure_checkpoint(
                 "A dp3 policy uses no mask: --mask-source, --segmenter and --prompt do not apply."
             )
         seg = steps[SEGMENTATION_STEP]["config"]
+        if mask_source is not None:
+            segmenter, prompt = rollout_segmenter_defaults(config.get("mask_provenance"), mask_source,
+                                                           segmenter, prompt)
         for key, value in (("mask_source", mask_source), ("segmenter", segmenter), ("prompt", prompt)):
             if value is not None:
                 config[key] = seg[key] = value

@@ -316,7 +316,14 @@ def annotate_dataset(
     staged = work / "dataset"
     if staged.exists():
         shutil.rmtree(staged)
-    feature = {"dtype": "image", "shape": (height, width, 3), "names": ["height", "width", "channels"]}
+    # How the masks were made travels with the mask feature (info.json), so training copies it into the
+    # checkpoint (AttentionDP3Config.mask_provenance) and rollout can default to the same segmenter.
+    feature = {
+        "dtype": "image",
+        "shape": (height, width, 3),
+        "names": ["height", "width", "channels"],
+        "info": {"mask_provenance": {"segmenter": settings["segmenter"], "prompt": prompt, "camera": camera}},
+    }
     add_features(
         source,
         {mask_key: (lambda row, ep, frame: cache.png(int(ep), int(frame)), feature)},

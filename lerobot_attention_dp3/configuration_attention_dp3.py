@@ -171,6 +171,9 @@ class AttentionDP3Config(PreTrainedConfig):
     # rollout's control rate (lerobot-rollout --fps; 30 Hz is what lerobot-record records at).
     safety_max_speed: list[float] | None = None
     safety_fps: float = 30.0
+    # What checkpoints saved before safety_max_speed hold: a per-tick limit (safety_max_speed =
+    # safety_max_delta * safety_fps). Read for compatibility; new configs set safety_max_speed.
+    safety_max_delta: list[float] | None = None
     safety_max_repeated_depth_frames: int = 10
     safety_min_valid_depth_fraction: float = 0.05
 
@@ -278,6 +281,13 @@ class AttentionDP3Config(PreTrainedConfig):
             raise ValueError(f"inference_dtype={self.inference_dtype!r}: use 'float32' or 'bfloat16'.")
         if not self.safety_fps > 0:
             raise ValueError(f"safety_fps={self.safety_fps}: give the rollout's control rate in Hz (> 0).")
+        if self.safety_max_delta is not None:
+            if self.safety_max_speed is not None:
+                raise ValueError(
+                    "Give safety_max_speed (per second) or the older safety_max_delta (per tick), not both."
+                )
+            self.safety_max_speed = [float(d) * self.safety_fps for d in self.safety_max_delta]
+            self.safety_max_delta = None
         for name in ("compile_model", "fast_inference", "cpu_packed_weights"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}={getattr(self, name)!r}: use true or false.")

@@ -126,3 +126,10 @@ def test_safety_steps_follow_the_feature_names_not_the_shapes(state_names, actio
     assert ("AttentionDP3ActionSafetyStep" in names) is expected
     if expected:
         assert post.steps[-1].fps == 10.0 and cfg.commands_joint_positions
+
+
+def test_configs_with_a_per_tick_limit_still_load():
+    cfg = config(AttentionDP3Config, safety_max_delta=[3.0] * 6, safety_fps=10.0)
+    assert cfg.safety_max_speed == [30.0] * 6 and cfg.safety_max_delta is None
+    with pytest.raises(ValueError, match="not both"):
+        config(AttentionDP3Config, safety_max_delta=[3.0] * 6, safety_max_speed=[30.0] * 6)

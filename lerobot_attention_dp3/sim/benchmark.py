@@ -16,9 +16,8 @@ collided with a distractor); the counts per level are in ``results.json`` and ``
 
 Actions are the real SO-101's absolute joint targets by default (``--action-space joint``);
 ``--action-space ee_delta`` records and evaluates the simulator's native end-effector moves instead. The
-rollout safety steps are switched off for the simulated arm (``--policy.rollout_safety=false``): their
-default rate limit is a share of the training range per tick, which would slow the simulated arm's
-first move to the top-down pose.
+rollout safety steps are switched off for the simulated arm (``--policy.rollout_safety=false``): the
+scripted expert moves a joint up to 155 degrees per second, faster than their default speed limit.
 
 Every stage is resumable: the dataset, each training run (``lerobot-train --resume``) and each
 evaluation are kept in ``--output`` and skipped when complete.
@@ -331,13 +330,18 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--variants", nargs="+", default=["dp3", "attention_dp3"], choices=sorted(VARIANTS))
     p.add_argument("--masks", nargs="+", default=["gt"], help="gt, hsv, dropout:P")
     p.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3, 4, 5])
-    p.add_argument("--episodes", type=int, default=10, help="scripted demonstrations (the paper: 10)")
+    p.add_argument(
+        "--episodes", type=int, default=50,
+        help="scripted demonstrations (the paper: 10; with 10, DP3 does not generalise to new cube positions "
+             "here, BENCHMARKS.md)",
+    )
     p.add_argument("--eval-episodes", type=int, default=50, help="evaluation episodes per level")
     p.add_argument(
-        "--steps", type=int, default=1200,
-        help="training steps per policy (the default fits the whole run in two hours on a 2-core CPU)",
+        "--steps", type=int, default=6000,
+        help="training steps per policy (dp3 on 50 demonstrations: 6/20 at 2000 steps, 9/20 at 6000 and 8000 "
+             "in BENCHMARKS.md's recipe runs)",
     )
-    p.add_argument("--save-freq", type=int, default=600, help="checkpoint every this many steps")
+    p.add_argument("--save-freq", type=int, default=1500, help="checkpoint every this many steps")
     p.add_argument(
         "--curve-episodes", type=int, default=20,
         help="episodes at 0 distractors for every saved checkpoint (the learning curve); 0 skips it",
@@ -369,8 +373,8 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-QUICK = {"variants": ["attention_dp3"], "steps": 300, "save_freq": 300, "batch_size": 16, "levels": [0, 3],
-         "eval_episodes": 10, "curve_episodes": 0}
+QUICK = {"variants": ["attention_dp3"], "episodes": 10, "steps": 300, "save_freq": 300, "batch_size": 16,
+         "levels": [0, 3], "eval_episodes": 10, "curve_episodes": 0}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -190,11 +190,15 @@ class AttentionDP3Model(nn.Module):
             features.append(self.field_encoder(fields, xyz))
         return torch.cat(features, dim=-1).reshape(b, t, -1).flatten(1)
 
-    def sampling_timesteps(self) -> list[int]:
-        """The DDIM timesteps of one sampling run, in calling order (``num_inference_steps`` of them)."""
+    def _sampling_scheduler(self) -> DDIMScheduler:
+        """A copy of the noise scheduler set to ``num_inference_steps`` (the shared one stays as it is)."""
         scheduler = copy.copy(self.noise_scheduler)
         scheduler.set_timesteps(self.config.num_inference_steps)
-        return [int(t) for t in scheduler.timesteps]
+        return scheduler
+
+    def sampling_timesteps(self) -> list[int]:
+        """The DDIM timesteps of one sampling run, in calling order (``num_inference_steps`` of them)."""
+        return [int(t) for t in self._sampling_scheduler().timesteps]
 
     def conditional_sample(
         self, batch_size: int, global_cond: Tensor, noise: Tensor | None = None, unet: nn.Module | None = None
@@ -212,8 +216,7 @@ class AttentionDP3Model(nn.Module):
             if noise is None
             else noise.to(device=global_cond.device, dtype=global_cond.dtype)
         )
-        scheduler = copy.copy(self.noise_scheduler)
-        scheduler.set_timesteps(self.config.num_inference_steps)
+        scheduler = self._sampling_scheduler()
         for t in scheduler.timesteps:
             timestep = torch.full((batch_size,), int(t), dtype=torch.long, device=sample.device)
             model_output = unet(sample, timestep, global_cond=global_cond)

@@ -423,9 +423,6 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
         self._tick = 0
         self._mask: Tensor | None = None
 
-    def _consumed(self, tick: int) -> bool:
-        return observation_is_consumed(tick, self.n_obs_steps, self.n_action_steps)
-
     def _prompts(self, count: int) -> list[str]:
         if self.mask_source != "grounded_sam2":
             return [""] * count  # colour and empty segmenters take no prompt
@@ -453,7 +450,7 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
         if (
             training
             or self._mask is None
-            or self._consumed(self._tick)
+            or observation_is_consumed(self._tick, self.n_obs_steps, self.n_action_steps)
             or self._mask.shape[0] != rgb.shape[0]
         ):
             frames = rgb.reshape(-1, *rgb.shape[-3:])

@@ -352,10 +352,8 @@ class AttentionDP3ActionSafetyStep(PolicyActionProcessorStep):
         if self._last is not None and self._last.shape != target.shape:
             self._last = None  # another batch size: a new set of arms
         measured = channel.measured
-        if measured is None or measured.shape != target.shape:
-            measured, measured_now = None, torch.zeros(target.shape[0], dtype=torch.bool)
-        else:
-            measured_now = channel.measured_now
+        if measured is not None and measured.shape != target.shape:
+            measured = None  # read for another batch size
         finite = torch.isfinite(target).all(dim=-1)  # (B,)
         hold = ~finite if channel.hold_reason is None else torch.ones_like(finite)
         if bool(hold.any()):
@@ -366,19 +364,19 @@ class AttentionDP3ActionSafetyStep(PolicyActionProcessorStep):
             elif self._last is None:
                 position = measured
             else:
-                position = torch.where(measured_now[:, None], measured, self._last)
+                position = torch.where(channel.measured_now[:, None], measured, self._last)
             if position is None or not bool(torch.isfinite(position[hold]).all()):
                 raise FloatingPointError(f"{reason} and no measured position to hold; not sending it.")
             target[hold] = position[hold]
             self.holds += 1
         before = target.clone()
-        target = torch.minimum(torch.maximum(target, self._lo), self._hi)
+        target = torch.clamp(target, self._lo, self._hi)
         reference = self._last if self._last is not None else measured
         if reference is not None:
             known = torch.isfinite(reference)
             low = torch.where(known, reference - self._step, -torch.inf)
             high = torch.where(known, reference + self._step, torch.inf)
-            target = torch.minimum(torch.maximum(target, low), high)
+            target = torch.clamp(target, low, high)
         if not torch.equal(before, target):
             self.clamped += 1
         self._last = target.clone()

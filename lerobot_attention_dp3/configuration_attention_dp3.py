@@ -89,7 +89,9 @@ class AttentionDP3Config(PreTrainedConfig):
     ``safety_limit_margin``, and to ``safety_max_speed`` (units per second) at the control rate
     ``safety_fps``; the arm holds on non-finite state or actions, lost or frozen depth (see
     ``robot/safety.py``). ``state_names`` and ``action_names`` are filled in from the dataset when
-    LeRobot builds the policy.
+    LeRobot builds the policy. When segmentation fails or a depth frame leaves no point in the workspace
+    box, the last good mask or point cloud stands in for up to ``fault_reuse_s`` seconds (``inf``: without
+    limit), then the arm holds until the input recovers (``robot/faults.py``).
     """
 
     # Inputs / outputs
@@ -176,6 +178,8 @@ class AttentionDP3Config(PreTrainedConfig):
     safety_max_delta: list[float] | None = None
     safety_max_repeated_depth_frames: int = 10
     safety_min_valid_depth_fraction: float = 0.05
+    safety_max_repeated_rgb_frames: int = 10
+    fault_reuse_s: float = 1.0
 
     # Sample through lerobot_attention_dp3.inference's kernels, on a copy of the U-Net: convolutions as
     # GEMMs on CPU, each FiLM product once per chunk. False samples with LeRobot's stock layers, as trained.
@@ -281,6 +285,11 @@ class AttentionDP3Config(PreTrainedConfig):
             raise ValueError(f"inference_dtype={self.inference_dtype!r}: use 'float32' or 'bfloat16'.")
         if not self.safety_fps > 0:
             raise ValueError(f"safety_fps={self.safety_fps}: give the rollout's control rate in Hz (> 0).")
+        if not self.fault_reuse_s >= 0:
+            raise ValueError(
+                f"fault_reuse_s={self.fault_reuse_s}: give the seconds a last good mask or point cloud may "
+                "stand in for a failed one (>= 0; inf: without limit)."
+            )
         if self.safety_max_delta is not None:
             if self.safety_max_speed is not None:
                 raise ValueError(

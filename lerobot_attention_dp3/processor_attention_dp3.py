@@ -40,6 +40,8 @@ from .configuration_attention_dp3 import (
 )
 from .perception import geometry
 from .perception.calibration import CameraCalibration
+from .perception.segmentation import SegmentationError
+from .robot.faults import SAFETY_CHANNEL_KEY, StaleInput, reuse_ticks, safety_channel
 
 logger = logging.getLogger(__name__)
 
@@ -82,8 +84,13 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         ``observation.attention_fields``: (..., N, 3) float32, [targetness, saliency, backgroundness].
 
     A frame with no valid point in the box raises :class:`EmptyPointCloudError` in training (batches
-    that carry an action); at rollout the previous frame's output is reused for that batch element
-    (counted in ``empty_frames``, logged) and only a first frame with no point raises.
+    that carry an action). At rollout the previous frame's output is reused for that batch element
+    (counted in ``empty_frames``) for up to ``fault_reuse_s`` seconds at the control rate ``fps``; past
+    that the arm holds through the pipeline's safety steps until a frame has points again (without
+    safety steps the step raises), see :mod:`lerobot_attention_dp3.robot.faults`. A first frame with no
+    point raises, and so does a first rollout frame whose median depth, read in the calibration's
+    ``depth.unit_m``, is implausibly near or far for this camera and workspace box (a depth unit of
+    another camera model).
 
     On CPU, outputs are cached per distinct (depth, mask) frame (``cache_frames`` entries, LRU), so
     repeated epochs over a dataset pay for the geometry once.
@@ -101,6 +108,8 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
     target_points: float = 0.0
     use_mask: bool = True
     cache_frames: int = 20000
+    fault_reuse_s: float = 1.0
+    fps: float = 30.0
 
     def __post_init__(self):
         if self.calibration_file:
@@ -128,6 +137,14 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         self._cache: OrderedDict[bytes, tuple[Tensor, Tensor | None]] = OrderedDict()
         self._last: tuple[Tensor, Tensor | None] | None = None
         self.empty_frames = 0
+        self.cloud_fault = StaleInput(
+            "point cloud",
+            "that the depth camera sees the workspace, its calibration (T_base_color) and "
+            "--policy.workspace_min/max",
+            reuse_ticks(self.fault_reuse_s, self.fps),
+            self.fps,
+        )
+        self.reset()
 
     def get_config(self) -> dict[str, Any]:
         return {
@@ -142,6 +159,8 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
             "target_points": self.target_points,
             "use_mask": self.use_mask,
             "cache_frames": self.cache_frames,
+            "fault_reuse_s": self.fault_reuse_s,
+            "fps": self.fps,
         }
 
     def transform_features(
@@ -203,6 +222,27 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
                         "dataset_depth_unit to the dataset's --dataset.depth_output_unit ('mm' or 'm')."
                     )
         return depth[..., 0, :, :]
+
+    def _check_training_mask_is_binary(self, mask: Tensor) -> None:
+        """Refuse float dataset masks that an image transform has changed.
+
+        ``mask``: (..., C, H, W) float in [0, 1]. LeRobot's ``--dataset.image_transforms`` apply to every
+        camera key but depth, so the mask gets its own random colour jitter and affine warp, out of step
+        with depth. A stored mask is binary (0 / 255); a frame where most target pixels lie strictly
+        between 0.1 and 0.9 has been jittered (lossy video masks stay binary away from the edges).
+        """
+        frames = mask[..., 0, :, :].reshape(-1, mask.shape[-2] * mask.shape[-1])
+        target = (frames > 0.1).sum(dim=1)
+        soft = ((frames > 0.1) & (frames < 0.9)).sum(dim=1)
+        jittered = (target > 0) & (soft * 2 > target)
+        if bool(jittered.any()):
+            share = float(soft[jittered].sum() / target[jittered].sum())
+            raise ValueError(
+                f"'{self.mask_key}' is not binary in {int(jittered.sum())} of {frames.shape[0]} frames "
+                f"({share:.0%} of their target pixels lie between 0.1 and 0.9): image transforms have "
+                "changed it, and they warp it out of alignment with depth. Train with "
+                "--dataset.image_transforms.enable=false (the default)."
+            )
 
     def _check_mask(self, mask: Tensor) -> Tensor:
         c = self._calib.color
@@ -281,9 +321,14 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
                 f"The observation has no '{self.depth_key}' (keys: {sorted(observation)}). Record camera "
                 f"'{self.camera}' with use_depth=true, or set --policy.camera to the RGB-D camera's name."
             )
+        channel = self._take_safety_channel()
         raw_depth = torch.as_tensor(observation[self.depth_key])
         unit_m = self._depth_unit_m(raw_depth)
         depth = self._check_depth(raw_depth, unit_m)
+        # Training and offline-evaluation batches carry the action; rollout observations do not.
+        training = self._current_transition.get(TransitionKey.ACTION) is not None
+        if not training and self._tick == 0 and not depth.dtype.is_floating_point:
+            self._check_rollout_depth_unit(depth, unit_m)
         masks = None
         if self.use_mask:
             if self.mask_key not in observation:
@@ -291,13 +336,15 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
                     f"The observation has no '{self.mask_key}'. Annotate the dataset with masks "
                     "(attention-dp3-annotate) or choose a segmenter, or train policy type dp3."
                 )
-            masks = self._check_mask(torch.as_tensor(observation[self.mask_key], device=depth.device))
+            raw_mask = torch.as_tensor(observation[self.mask_key], device=depth.device)
+            masks = self._check_mask(raw_mask)
+            if training and raw_mask.dtype.is_floating_point:
+                self._check_training_mask_is_binary(raw_mask)
         lead = depth.shape[:-2]
         flat_depth = depth.reshape(-1, *depth.shape[-2:])
         flat_masks = None if masks is None else masks.reshape(-1, *masks.shape[-2:])
-        # Training and offline-evaluation batches carry the action; rollout observations do not.
-        training = self._current_transition.get(TransitionKey.ACTION) is not None
         const = self._constants(depth.device)
+        self._empty_reason = None
         clouds, fields = [], []
         for i in range(flat_depth.shape[0]):
             mask_i = None if flat_masks is None else flat_masks[i]
@@ -318,7 +365,61 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
             observation[OBS_ATTENTION_FIELDS] = torch.stack(fields).reshape(*lead, self.num_points, 3)
         if not training:
             self._last = (observation[OBS_POINT_CLOUD], observation.get(OBS_ATTENTION_FIELDS))
+            self._track_fault(channel)
+            self.cloud_fault.publish()
+            self._tick += 1
         return observation
+
+    def _take_safety_channel(self):
+        """The guard's safety channel of this tick, removed from the transition so the batch never
+        carries it (see :mod:`lerobot_attention_dp3.robot.faults`)."""
+        channel = safety_channel(self._current_transition)
+        complementary = self._current_transition.get(TransitionKey.COMPLEMENTARY_DATA)
+        if complementary and SAFETY_CHANNEL_KEY in complementary:
+            self._current_transition[TransitionKey.COMPLEMENTARY_DATA] = {
+                k: v for k, v in complementary.items() if k != SAFETY_CHANNEL_KEY
+            }
+        return channel
+
+    def _track_fault(self, channel) -> None:
+        fault = self.cloud_fault
+        if self._empty_reason is None:
+            fault.recover(self._tick)
+        elif fault.fail(self._tick, self._empty_reason):
+            return
+        elif channel is None:
+            raise EmptyPointCloudError(
+                f"'{self.depth_key}': {fault.hold(self._tick)}. There are no safety steps to hold the arm "
+                "with (rollout_safety), so the rollout stops."
+            )
+        else:
+            channel.hold(fault.hold(self._tick))
+
+    def _check_rollout_depth_unit(self, depth: Tensor, unit_m: float) -> None:
+        """Refuse a first rollout frame whose median depth is implausible for this camera and box.
+
+        ``depth``: (..., H, W) raw sensor units. The median of the valid pixels, in metres under
+        ``unit_m``, must lie between a third of the distance from the depth camera to the nearest point
+        of the workspace box and three times the distance to its farthest corner (loose enough for a
+        floor seen behind the table); a unit that is 10x off (a D405's 0.1 mm read as a D435's 1 mm, or
+        the reverse) lands outside for a tabletop camera.
+        """
+        depth = depth.to(torch.int32)  # uint16 has no comparison kernels on CPU
+        valid = depth[depth > 0]
+        if valid.numel() < 100:
+            return  # too few pixels to judge: the empty-cloud handling speaks for this frame
+        median_m = float(valid.float().median()) * unit_m
+        near_m, far_m = geometry.box_distance_range(
+            self._calib.T_base_depth[:3, 3], self.workspace_min, self.workspace_max
+        )
+        if not near_m / 3.0 <= median_m <= 3.0 * far_m:
+            raise ValueError(
+                f"'{self.depth_key}': the median depth is {median_m:.3g} m when read in the calibration's "
+                f"depth.unit_m={unit_m:g} m, but the workspace box lies {near_m:.2f}-{far_m:.2f} m from the "
+                "camera. Either the depth unit is another camera model's (D405: 0.0001, D435: 0.001; "
+                "recalibrate with this camera or fix depth.unit_m in the calibration file), or the "
+                "calibration's T_base_color or --policy.workspace_min/max do not match this set-up."
+            )
 
     def _compute(
         self,
@@ -348,8 +449,7 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         if training or self._last is None:
             raise EmptyPointCloudError(f"'{self.depth_key}' frame {index}: {where}. {fix}")
         self.empty_frames += 1
-        logger.warning("'%s' frame %d: %s; reusing the previous frame's points (%d so far).", self.depth_key,
-                       index, where, self.empty_frames)
+        self._empty_reason = f"frame {index}: {where}"
 
         def previous(last: Tensor | None) -> Tensor | None:
             if last is None:
@@ -361,6 +461,9 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
 
     def reset(self) -> None:
         self._last = None
+        self._tick = 0
+        self._empty_reason: str | None = None
+        self.cloud_fault.recover(0)
 
 
 @dataclass
@@ -376,8 +479,15 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
 
     At rollout the policy consumes observations only on the tick it samples a chunk and the
     ``n_obs_steps - 1`` ticks before, so segmentation runs on those ticks only (twice per chunk with
-    DP3's settings) and other ticks reuse the last mask. A failed or empty segmentation gives an empty
-    mask (all-background fields), counted in ``failures``; the robot keeps going.
+    DP3's settings) and other ticks reuse the last mask.
+
+    Faults at rollout (:mod:`lerobot_attention_dp3.robot.faults`): when the segmenter finds no target in
+    an image (counted in ``failures``) or raises (``errors``), the last good mask stands in for up to
+    ``fault_reuse_s`` seconds at the control rate ``fps``; past that the arm holds through the
+    pipeline's safety steps until a mask is found again (while failing, every tick is segmented). An
+    error is never turned into an empty mask: with no good mask to reuse, or no safety steps to hold
+    with, it raises :class:`SegmentationError`. Nothing found with no safety steps gives the empty mask
+    (all-background fields). In training every segmenter error raises.
     """
 
     camera: str = "front"
@@ -386,6 +496,8 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
     prompt: str | None = None
     n_obs_steps: int = 2
     n_action_steps: int = 8
+    fault_reuse_s: float = 1.0
+    fps: float = 30.0
 
     def __post_init__(self):
         if self.mask_source not in MASK_SOURCES:
@@ -397,12 +509,24 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
             from .perception.segmentation import make_segmenter
 
             self._segmenter = make_segmenter(self.mask_source, **self.segmenter)
+        self.mask_fault = StaleInput(
+            "target mask",
+            f"the prompt, the lighting and that the target is in view of camera '{self.camera}' (and the "
+            "segmenter's device memory, if it raised)",
+            reuse_ticks(self.fault_reuse_s, self.fps),
+            self.fps,
+        )
         self.reset()
 
     @property
     def failures(self) -> int:
-        """Images for which the segmenter found nothing or raised."""
+        """Images in which the segmenter found no target."""
         return 0 if self._segmenter is None else self._segmenter.failures
+
+    @property
+    def errors(self) -> int:
+        """Images whose segmentation raised."""
+        return 0 if self._segmenter is None else self._segmenter.errors
 
     def get_config(self) -> dict[str, Any]:
         return {
@@ -412,6 +536,8 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
             "prompt": self.prompt,
             "n_obs_steps": self.n_obs_steps,
             "n_action_steps": self.n_action_steps,
+            "fault_reuse_s": self.fault_reuse_s,
+            "fps": self.fps,
         }
 
     def transform_features(
@@ -422,6 +548,8 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
     def reset(self) -> None:
         self._tick = 0
         self._mask: Tensor | None = None
+        self._good: Tensor | None = None
+        self.mask_fault.recover(0)
 
     def _prompts(self, count: int) -> list[str]:
         if self.mask_source != "grounded_sam2":
@@ -447,21 +575,65 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
             )
         rgb = torch.as_tensor(observation[self.rgb_key])
         training = self._current_transition.get(TransitionKey.ACTION) is not None
-        if (
-            training
-            or self._mask is None
+        if training:
+            self._mask = self._segment(rgb)
+        elif (
+            self._mask is None
             or observation_is_consumed(self._tick, self.n_obs_steps, self.n_action_steps)
+            or self.mask_fault.failing  # every tick until it recovers
             or self._mask.shape[0] != rgb.shape[0]
         ):
-            frames = rgb.reshape(-1, *rgb.shape[-3:])
-            prompts = self._prompts(rgb.shape[0])
-            per_frame = [p for p in prompts for _ in range(frames.shape[0] // len(prompts))]
-            masks = torch.from_numpy(self._segmenter.segment(frames, per_frame)).to(rgb.device)
-            self._mask = masks.reshape(*rgb.shape[:-3], 1, *rgb.shape[-2:])
+            self._mask = self._segment_at_rollout(rgb)
         if not training:
+            self.mask_fault.publish()
             self._tick += 1
         observation[self.mask_key] = self._mask
         return observation
+
+    def _segment(self, rgb: Tensor) -> Tensor:
+        """(..., 3, H, W) RGB -> (..., 1, H, W) bool masks (raises :class:`SegmentationError`)."""
+        frames = rgb.reshape(-1, *rgb.shape[-3:])
+        prompts = self._prompts(rgb.shape[0])
+        per_frame = [p for p in prompts for _ in range(frames.shape[0] // len(prompts))]
+        masks = torch.from_numpy(self._segmenter.segment(frames, per_frame)).to(rgb.device)
+        return masks.reshape(*rgb.shape[:-3], 1, *rgb.shape[-2:])
+
+    def _segment_at_rollout(self, rgb: Tensor) -> Tensor:
+        channel = safety_channel(self._current_transition)
+        good = self._good if self._good is not None and self._good.shape[0] == rgb.shape[0] else None
+        try:
+            masks = self._segment(rgb)
+        except SegmentationError as error:
+            if self.mask_fault.fail(self._tick, str(error)) and good is not None:
+                return good
+            if good is None:
+                raise SegmentationError(
+                    f"{error}; there is no earlier good mask to reuse, so no action is computed. Check "
+                    f"{self.mask_fault.check}."
+                ) from error
+            self._hold(channel, error)
+            return good
+        found = masks.reshape(masks.shape[0], -1).any(dim=1)
+        if bool(found.all()) or not self._segmenter.empty_is_failure:
+            self.mask_fault.recover(self._tick)
+            self._good = masks
+            return masks
+        reason = f"no target found in {int((~found).sum())} of {found.numel()} images"
+        if self.mask_fault.fail(self._tick, reason) and good is not None:
+            return torch.where(found.reshape(-1, *[1] * (masks.ndim - 1)), masks, good)
+        self._hold(channel, None)
+        return masks
+
+    def _hold(self, channel, error: SegmentationError | None) -> None:
+        """Past the reuse bound: hold the arm through ``channel``, or raise when there is none."""
+        if channel is not None:
+            channel.hold(self.mask_fault.hold(self._tick))
+        elif error is not None:
+            reason = self.mask_fault.hold(self._tick)
+            raise SegmentationError(
+                f"{reason}. There are no safety steps to hold the arm with (rollout_safety), so the rollout "
+                "stops."
+            ) from error
 
 
 def make_attention_dp3_pre_post_processors(
@@ -481,6 +653,8 @@ def make_attention_dp3_pre_post_processors(
         prompt=config.prompt,
         n_obs_steps=config.n_obs_steps,
         n_action_steps=config.n_action_steps,
+        fault_reuse_s=config.fault_reuse_s,
+        fps=config.safety_fps,
     )
     observation_step = AttentionDP3ObservationProcessorStep(
         camera=config.camera,
@@ -494,6 +668,8 @@ def make_attention_dp3_pre_post_processors(
         target_points=config.target_points,
         use_mask=config.uses_attention,
         cache_frames=config.point_cloud_cache_frames,
+        fault_reuse_s=config.fault_reuse_s,
+        fps=config.safety_fps,
     )
     # Rollout safety needs joint-position actions ("hold" sends the measured joint positions): the
     # dataset's feature names say so, not the shapes (a 6-d end-effector action has a 6-d state too).

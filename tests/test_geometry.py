@@ -156,3 +156,14 @@ def test_lookup_and_tri_field():
     assert geometry.lookup(image, uv, torch.tensor([True, True, False])).tolist() == [1.0, 2.0, 0.0]
     fields = geometry.tri_field(torch.tensor([True, False]), torch.tensor([0.5, 0.9]))
     assert fields.tolist() == [[1.0, 0.5, 0.0], [0.0, 0.0, 1.0]]
+
+
+def test_box_distance_range_outside_and_inside():
+    box_min, box_max = [0.0, -0.3, 0.0], [0.4, 0.3, 0.3]
+    near, far = geometry.box_distance_range(np.array([0.0, 0.0, 0.7]), box_min, box_max)
+    assert near == pytest.approx(0.4)  # straight down to the top face
+    assert far == pytest.approx(np.sqrt(0.4**2 + 0.3**2 + 0.7**2))  # a bottom corner at x = 0.4
+    near, far = geometry.box_distance_range(np.array([-0.3, 0.0, 0.7]), box_min, box_max)
+    assert near == pytest.approx(np.hypot(0.3, 0.4))  # to the top edge at x = 0
+    near, _ = geometry.box_distance_range(np.array([0.2, 0.0, 0.1]), box_min, box_max)
+    assert near == 0.0

@@ -6,10 +6,13 @@ import torch
 from lerobot.processor import PolicyProcessorPipeline, TransitionKey
 
 from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
+from lerobot_attention_dp3.perception.segmentation import SegmentationError, Segmenter
 from lerobot_attention_dp3.processor_attention_dp3 import (
     AttentionDP3ObservationProcessorStep,
     EmptyPointCloudError,
 )
+from lerobot_attention_dp3.robot.faults import SAFETY_CHANNEL_KEY
+from lerobot_attention_dp3.robot.safety import SafetyChannel
 from lerobot_attention_dp3.tools.synthetic import CUBE_SIZE, Scene, make_calibration, render
 
 DEPTH = "observation.images.front_depth"
@@ -156,7 +159,7 @@ def test_all_invalid_depth_and_empty_crop(calib, frame):
     assert step.empty_frames == 1
     far_box = make_step(calib, workspace_min=[2.0, 2.0, 2.0], workspace_max=[3.0, 3.0, 3.0])
     with pytest.raises(EmptyPointCloudError, match="none inside the workspace box"):
-        run(far_box, obs)
+        run(far_box, {k: v.unsqueeze(1) for k, v in obs.items()}, action=torch.zeros(1, 16, 6))
 
 
 def test_few_points_are_repeated_not_zero_padded(calib, frame):
@@ -278,3 +281,147 @@ def test_segmenter_needs_a_prompt_or_task(frame, tmp_path):
 def test_unknown_mask_source_is_rejected():
     with pytest.raises(ValueError, match="mask_source"):
         segmentation_step(mask_source="magic")
+
+
+def test_rollout_depth_in_another_cameras_unit_is_refused_on_the_first_frame(calib, frame):
+    obs = rollout_obs(frame)
+    as_d405 = (obs[DEPTH].to(torch.int32) * 10).clamp(max=65535).to(torch.uint16)  # 0.1 mm read as 1 mm
+    with pytest.raises(ValueError, match=r"median depth is .* depth.unit_m=0.001"):
+        run(make_step(calib), {DEPTH: as_d405, MASK: obs[MASK]})
+    as_tenth = (obs[DEPTH].to(torch.int32) // 10).to(torch.uint16)
+    with pytest.raises(ValueError, match="another camera model's"):
+        run(make_step(calib), {DEPTH: as_tenth, MASK: obs[MASK]})
+    run(make_step(calib), obs)  # the right unit passes
+
+
+def with_channel(observation, channel):
+    return {
+        TransitionKey.OBSERVATION: observation,
+        TransitionKey.ACTION: None,
+        TransitionKey.COMPLEMENTARY_DATA: {SAFETY_CHANNEL_KEY: channel},
+    }
+
+
+def test_empty_clouds_reuse_the_last_points_for_a_bounded_time_then_hold(calib, frame):
+    obs = rollout_obs(frame)
+    blank = {DEPTH: torch.zeros_like(obs[DEPTH]), MASK: obs[MASK]}
+    step = make_step(calib, fault_reuse_s=0.1, fps=30.0)  # 3 ticks
+    good = run(step, obs)
+    for _ in range(3):
+        assert torch.equal(run(step, blank)[OBS_POINT_CLOUD], good[OBS_POINT_CLOUD])
+    with pytest.raises(EmptyPointCloudError, match=r"point cloud has failed for 0.13 s .* no safety steps"):
+        run(step, blank)  # no guard in this pipeline: nothing can hold the arm
+
+    step = make_step(calib, fault_reuse_s=0.1, fps=30.0)
+    step(with_channel(obs, SafetyChannel()))
+    reasons = []
+    for _ in range(5):
+        channel = SafetyChannel()  # the guard gives every tick a fresh hold reason
+        out = step(with_channel(blank, channel))
+        assert SAFETY_CHANNEL_KEY not in out[TransitionKey.COMPLEMENTARY_DATA]  # never reaches the batch
+        assert torch.equal(out[TransitionKey.OBSERVATION][OBS_POINT_CLOUD], good[OBS_POINT_CLOUD])
+        reasons.append(channel.hold_reason)
+    assert reasons[:3] == [None] * 3
+    assert all("point cloud has failed" in r and "workspace_min/max" in r for r in reasons[3:])
+    channel = SafetyChannel()
+    step(with_channel(obs, channel))  # recovered: the arm goes on
+    assert channel.hold_reason is None and step.cloud_fault.held == 2 and step.cloud_fault.reused == 3
+
+
+class ScriptedSegmenter(Segmenter):
+    """Finds the target (a fixed square), finds nothing, or raises, as ``mode`` says."""
+
+    kind = "scripted"
+    mode = "found"
+
+    def _segment(self, frames, prompts, given_masks):
+        if self.mode == "error":
+            raise RuntimeError("CUDA out of memory (simulated)")
+        masks = np.zeros(frames.shape[:3], dtype=bool)
+        if self.mode == "found":
+            masks[:, 10:20, 10:20] = True
+        return masks
+
+
+def scripted_step(**kwargs):
+    step = segmentation_step(mask_source="none", n_obs_steps=1, n_action_steps=1, fps=30.0, **kwargs)
+    step._segmenter = ScriptedSegmenter()  # n_action_steps=1: every tick is segmented
+    return step
+
+
+@pytest.mark.parametrize("fault", ["nothing_found", "error"])
+def test_segmentation_faults_reuse_the_last_good_mask_then_hold(frame, fault):
+    step = scripted_step(fault_reuse_s=0.1)  # 3 ticks
+    good = step(with_channel(rgb_obs(frame), SafetyChannel()))[TransitionKey.OBSERVATION][MASK]
+    assert good.any()
+    step._segmenter.mode = {"nothing_found": "nothing", "error": "error"}[fault]
+    reasons = []
+    for _ in range(5):
+        channel = SafetyChannel()
+        mask = step(with_channel(rgb_obs(frame), channel))[TransitionKey.OBSERVATION][MASK]
+        if fault == "error" or len(reasons) < 3:
+            assert torch.equal(mask, good)  # an error never becomes an empty mask
+        else:
+            assert not mask.any()  # nothing found, past the bound: the segmenter's answer (the arm holds)
+        reasons.append(channel.hold_reason)
+    assert reasons[:3] == [None] * 3
+    assert all(r.startswith("the target mask has failed for") for r in reasons[3:])
+    expected = "CUDA out of memory" if fault == "error" else "no target found in 1 of 1 images"
+    assert expected in reasons[3]
+    step._segmenter.mode = "found"
+    channel = SafetyChannel()
+    step(with_channel(rgb_obs(frame), channel))
+    assert channel.hold_reason is None and not step.mask_fault.failing
+    assert (step.failures, step.errors) == ((5, 0) if fault == "nothing_found" else (0, 5))
+
+
+def test_segmentation_errors_raise_where_nothing_can_hold(frame):
+    step = scripted_step(fault_reuse_s=0.0)
+    step._segmenter.mode = "error"
+    with pytest.raises(SegmentationError, match="no earlier good mask"):
+        run(step, rgb_obs(frame))  # the first tick: nothing to reuse
+    step._segmenter.mode = "found"
+    run(step, rgb_obs(frame))
+    step._segmenter.mode = "error"
+    with pytest.raises(SegmentationError, match="no safety steps to hold the arm"):
+        run(step, rgb_obs(frame))
+    with pytest.raises(SegmentationError, match="CUDA out of memory"):  # training never reuses a mask
+        run(step, {k: v.unsqueeze(1) for k, v in rgb_obs(frame).items()}, action=torch.zeros(1, 16, 6))
+    step._segmenter.mode = "nothing"
+    assert not run(step, rgb_obs(frame))[MASK].any()  # nothing found, no guard: the empty mask
+
+
+def test_fault_counters_reach_the_rerun_view_only_when_one_is_open(frame, monkeypatch):
+    import rerun as rr
+
+    logged = {}
+    monkeypatch.setattr(rr, "log", lambda path, value: logged.__setitem__(path, value))
+    step = scripted_step(fault_reuse_s=0.1)
+    run(step, rgb_obs(frame))
+    assert logged == {}  # no recording open (lerobot-rollout without --display_data)
+    monkeypatch.setattr(rr, "get_data_recording", lambda *a, **k: object())
+    step._segmenter.mode = "nothing"
+    for _ in range(5):
+        step(with_channel(rgb_obs(frame), SafetyChannel()))
+    assert set(logged) == {f"attention_dp3/target_mask/{k}" for k in ("failing", "reused", "held", "faults")}
+    assert isinstance(logged["attention_dp3/target_mask/held"], rr.Scalars)
+    assert (step.mask_fault.reused, step.mask_fault.held, step.mask_fault.faults) == (3, 2, 1)
+
+
+def test_training_masks_changed_by_image_transforms_are_refused(calib, frame):
+    from lerobot.transforms import ImageTransforms, ImageTransformsConfig
+
+    obs = {k: v.unsqueeze(1) for k, v in rollout_obs(frame).items()}  # (B, T, ...) as in training
+    action = torch.zeros(1, 16, 6)
+    run(make_step(calib), obs, action=action)  # a stored mask is binary: accepted
+    brighter = {DEPTH: obs[DEPTH], MASK: obs[MASK] * 0.8}  # ColorJitter(brightness=0.8) on the mask
+    with pytest.raises(ValueError, match=r"not binary in 1 of 1 frames .*image_transforms.enable=false"):
+        run(make_step(calib), brighter, action=action)
+    # LeRobot's own transforms, all enabled, applied to the mask as lerobot-train applies them
+    config = ImageTransformsConfig(enable=True, max_num_transforms=6)
+    config.tfs = {k: v for k, v in config.tfs.items() if k in ("brightness", "contrast")}
+    torch.manual_seed(0)
+    mask3 = obs[MASK][:, 0].expand(-1, 3, -1, -1)
+    jittered = torch.stack([ImageTransforms(config)(mask3[0]) for _ in range(8)])[:, None]
+    with pytest.raises(ValueError, match="not binary"):
+        run(make_step(calib), {DEPTH: obs[DEPTH].expand(8, -1, -1, -1, -1), MASK: jittered}, action=action)

@@ -38,6 +38,7 @@ pytestmark = pytest.mark.slow
 MOTORS = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper"]
 N_ACTION_STEPS = 8  # the config's default: a new chunk every 8 ticks
 MAX_REPEATED_DEPTH = 3
+MAX_REPEATED_RGB = 2
 BIN = Path(sys.executable).parent
 
 
@@ -77,7 +78,9 @@ def checkpoint(synthetic_dataset, tmp_path_factory) -> Path:
         out / "checkpoints" / "000002" / "pretrained_model", out.parent / "robot_ckpt", calib_file,
         mask_source="hsv", segmenter={"color": "purple"},
     )
-    add_safety_to_checkpoint(robot_ckpt, max_repeated_depth_frames=MAX_REPEATED_DEPTH)
+    add_safety_to_checkpoint(
+        robot_ckpt, max_repeated_depth_frames=MAX_REPEATED_DEPTH, max_repeated_rgb_frames=MAX_REPEATED_RGB
+    )
     return robot_ckpt
 
 
@@ -140,16 +143,28 @@ class Frames:
         self.scene = Scene.sample(np.random.default_rng(3), 2)
         self.base = render(self.scene, self.calib)
         self.rng = np.random.default_rng(0)
-        self.mode = "ok"  # ok | frozen | blank | stalled
+        self.mode = "ok"  # ok | frozen | frozen_rgb | blank | stalled
+        self.target_visible = True  # False: the colour image shows no target (the cube painted grey)
         self.depth = self._noisy()
+        self.rgb = self._noisy_rgb()
 
     def _noisy(self) -> np.ndarray:
         depth = self.base["depth"].astype(np.int32)
         noise = self.rng.integers(-1, 2, size=depth.shape) * (depth > 0)
         return (depth + noise).astype(np.uint16)
 
+    def _noisy_rgb(self) -> np.ndarray:
+        rgb = self.base["rgb"] if self.target_visible else np.full_like(self.base["rgb"], 128)
+        noise = self.rng.integers(-1, 2, size=rgb.shape)
+        return np.clip(rgb.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+
+    def next_rgb(self) -> np.ndarray:
+        if self.mode in ("ok", "blank"):
+            self.rgb = self._noisy_rgb()
+        return self.rgb
+
     def next_depth(self) -> np.ndarray:
-        if self.mode == "ok":
+        if self.mode in ("ok", "frozen_rgb"):
             self.depth = self._noisy()
         elif self.mode == "blank":
             return np.zeros_like(self.depth)
@@ -179,7 +194,7 @@ class FakeRealSenseCamera:
 
     def read_latest(self, max_age_ms: int = 500):
         self._check_age(max_age_ms)
-        return self.frames.base["rgb"]
+        return self.frames.next_rgb()
 
     def read_latest_depth(self, max_age_ms: int = 500):
         self._check_age(max_age_ms)
@@ -340,7 +355,7 @@ def test_actions_reach_the_bus_in_motor_order_within_limits_at_chunk_cadence(
     assert not bus.mock.is_connected
 
 
-@pytest.mark.parametrize("fault", ["nan_state", "blank_depth", "frozen_depth"])
+@pytest.mark.parametrize("fault", ["nan_state", "blank_depth", "frozen_depth", "frozen_rgb"])
 def test_bad_frames_hold_the_arm(fault, checkpoint, hardware, tmp_path, monkeypatch):
     holder, frames = hardware
     ticks = Ticks(build_context(checkpoint, tmp_path, monkeypatch))
@@ -351,15 +366,16 @@ def test_bad_frames_hold_the_arm(fault, checkpoint, hardware, tmp_path, monkeypa
     if fault == "nan_state":
         bus.nan_reads = fault_ticks
     else:
-        frames.mode = {"blank_depth": "blank", "frozen_depth": "frozen"}[fault]
+        frames.mode = {"blank_depth": "blank", "frozen_depth": "frozen", "frozen_rgb": "frozen_rgb"}[fault]
     ticks.run(fault_ticks)
     frames.mode = "ok"
     ticks.run(N_ACTION_STEPS)
     goals = bus.goals()
     assert len(goals) == 5 + fault_ticks + N_ACTION_STEPS
-    # A frozen stream is accepted for MAX_REPEATED_DEPTH repeats, then the arm holds.
-    first_hold = 5 + (MAX_REPEATED_DEPTH if fault == "frozen_depth" else 0)
-    if fault == "frozen_depth":
+    # A frozen stream is accepted for MAX_REPEATED_DEPTH (MAX_REPEATED_RGB) repeats, then the arm holds.
+    repeats = {"frozen_depth": MAX_REPEATED_DEPTH, "frozen_rgb": MAX_REPEATED_RGB}.get(fault, 0)
+    first_hold = 5 + repeats
+    if repeats:
         held_at = as_array(goals[first_hold - 1])
     for i in range(first_hold, 5 + fault_ticks):
         np.testing.assert_allclose(as_array(goals[i]), held_at, atol=1e-6, err_msg=f"tick {i} did not hold")
@@ -367,6 +383,44 @@ def test_bad_frames_hold_the_arm(fault, checkpoint, hardware, tmp_path, monkeypa
     assert ticks.action_step.holds == ticks.guard.holds
     assert_safe(goals, safety_limits(checkpoint), bus.start)
     assert ticks.chunk_ticks == [0, 8, 16]  # the policy kept its cadence through the fault
+
+
+@pytest.mark.parametrize("fault", ["nothing_found", "segmenter_error"])
+def test_segmentation_faults_reuse_the_mask_then_hold_until_it_recovers(
+    fault, checkpoint, hardware, tmp_path, monkeypatch
+):
+    from lerobot_attention_dp3.perception.segmentation import HsvSegmenter
+
+    holder, frames = hardware
+    ticks = Ticks(build_context(checkpoint, tmp_path, monkeypatch))
+    segmentation = next(s for s in ticks.ctx.policy.preprocessor.steps if hasattr(s, "mask_fault"))
+    segmentation.mask_fault.max_ticks = 3
+    if fault == "segmenter_error":
+        original = HsvSegmenter._segment
+
+        def flaky(self, *args):
+            if not frames.target_visible:
+                raise RuntimeError("CUDA out of memory (simulated)")
+            return original(self, *args)
+
+        monkeypatch.setattr(HsvSegmenter, "_segment", flaky)
+    bus = holder["bus"]
+    ticks.run(5)
+    frames.target_visible = False  # ticks 5-16; the policy next reads a frame on tick 7
+    ticks.run(12)
+    frames.target_visible = True
+    ticks.run(N_ACTION_STEPS)
+    goals = bus.goals()
+    assert len(goals) == 17 + N_ACTION_STEPS
+    # Ticks 7-9 reuse the last good mask and move on; from tick 10 the arm holds until tick 17 finds
+    # the target again.
+    for i in range(10, 17):
+        np.testing.assert_allclose(as_array(goals[i]), as_array(goals[9]), atol=1e-6, err_msg=f"tick {i}")
+    assert ticks.action_step.holds == 7 and ticks.guard.holds == 0
+    assert (segmentation.mask_fault.reused, segmentation.mask_fault.held) == (3, 7)
+    assert not segmentation.mask_fault.failing
+    assert ticks.chunk_ticks == [0, 8, 16, 24]  # the policy kept its cadence through the hold
+    assert_safe(goals, safety_limits(checkpoint), bus.start)
 
 
 def test_policy_exception_ends_stock_rollout_and_holds_with_the_wrapper(

@@ -13,6 +13,7 @@ from lerobot_attention_dp3.perception.segmentation import (
     GroundTruthSegmenter,
     HsvSegmenter,
     NoneSegmenter,
+    SegmentationError,
     SegmenterConfigError,
     as_bool_masks,
     make_segmenter,
@@ -166,11 +167,14 @@ def test_ground_truth_passthrough_and_missing_mask():
         np.testing.assert_array_equal(segmenter.segment(images, ["x"], given_masks=given), truth)
     assert segmenter.failures == 0
 
-    missing = segmenter.segment(images, ["x"])
-    assert not missing.any() and missing.shape == (2, H, W)
-    wrong_size = segmenter.segment(images, ["x"], given_masks=truth[:, :100])
-    assert not wrong_size.any()
-    assert (segmenter.failures, segmenter.errors) == (4, 4)
+    # A missing or mis-shaped mask is an error, never an empty mask.
+    with pytest.raises(SegmentationError, match="no mask in the observation"):
+        segmenter.segment(images, ["x"])
+    with pytest.raises(SegmentationError, match=r"given masks are \(2, 100, 640\)"):
+        segmenter.segment(images, ["x"], given_masks=truth[:, :100])
+    assert (segmenter.failures, segmenter.errors) == (0, 4)
+    empty = segmenter.segment(images, ["x"], given_masks=np.zeros_like(truth))
+    assert not empty.any() and (segmenter.failures, segmenter.errors) == (2, 4)
     np.testing.assert_array_equal(as_bool_masks(batch_form[:, :1]), truth)
 
 
@@ -233,15 +237,16 @@ def test_grounded_sam2_nothing_detected_counts_failures(tiny_models):
     assert segmenter.detect(np.zeros((1, 120, 160, 3), np.uint8), ["red cube"]) == [None]
 
 
-def test_grounded_sam2_exception_gives_empty_masks(gsam, monkeypatch):
+def test_grounded_sam2_exception_raises_instead_of_empty_masks(gsam, monkeypatch):
     def broken(*args, **kwargs):
         raise RuntimeError("CUDA out of memory (simulated)")
 
     monkeypatch.setattr(gsam._sam_model, "forward", broken)
     failures, errors = gsam.failures, gsam.errors
-    masks = gsam.segment(np.full((2, 64, 80, 3), 128, np.uint8), ["red cube"])
-    assert masks.shape == (2, 64, 80) and not masks.any()
-    assert (gsam.failures - failures, gsam.errors - errors) == (2, 2)
+    with pytest.raises(SegmentationError, match="CUDA out of memory") as raised:
+        gsam.segment(np.full((2, 64, 80, 3), 128, np.uint8), ["red cube"])
+    assert isinstance(raised.value.__cause__, RuntimeError)
+    assert (gsam.failures - failures, gsam.errors - errors) == (0, 2)
     assert gsam.last_error == "RuntimeError: CUDA out of memory (simulated)"
 
 

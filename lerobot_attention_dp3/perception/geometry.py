@@ -81,6 +81,16 @@ def transform_points(points: Tensor, T: Tensor) -> Tensor:
     return points @ T[:3, :3].transpose(0, 1) + T[:3, 3]
 
 
+def box_distance_range(origin: np.ndarray, box_min, box_max) -> tuple[float, float]:
+    """Distances from ``origin`` (3,) to the nearest point and to the farthest corner of an axis-aligned
+    box ``[box_min, box_max]`` (3,) each, all in one frame, metres. The nearest is 0 inside the box."""
+    origin = np.asarray(origin, dtype=np.float64)
+    lo, hi = np.asarray(box_min, dtype=np.float64), np.asarray(box_max, dtype=np.float64)
+    near = float(np.linalg.norm(origin - np.clip(origin, lo, hi)))
+    far = float(np.linalg.norm(np.maximum(np.abs(origin - lo), np.abs(origin - hi))))
+    return near, far
+
+
 def in_box_columns(points_t: Tensor, box_min: Tensor, box_max: Tensor) -> Tensor:
     """(M,) bool: columns of (3, M) points inside the axis-aligned box [box_min, box_max] (3,), inclusive."""
     inside = (points_t[0] >= box_min[0]) & (points_t[0] <= box_max[0])

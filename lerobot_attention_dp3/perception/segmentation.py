@@ -11,12 +11,16 @@ The result is always a CPU numpy bool array with the images' height and width: o
 single target object (not the union of every detection). ``(H, W, 3)`` single images must be given as
 a batch of one.
 
-Runtime failures never raise: when a segmenter finds nothing, or raises while segmenting, the affected
-images get an all-False mask, :attr:`Segmenter.failures` grows by the number of such images (and
-:attr:`Segmenter.errors` too when it raised) and a warning is logged, at most once per
-``warn_interval_s`` seconds per segmenter. Inputs that break the contract above (wrong shape, dtype or
-number of prompts) are programming errors and raise ``ValueError``; configuration errors (a missing
-model folder, an unknown colour) raise :class:`SegmenterConfigError` when the segmenter is built.
+Two runtime outcomes are kept apart. **Nothing found** is an expected result: the affected images get
+an all-False mask, :attr:`Segmenter.failures` grows by their number and a warning is logged, at most
+once per ``warn_interval_s`` seconds per segmenter. **An error** (the model raised: CUDA out of memory,
+a broken checkpoint, a mis-shaped ground-truth mask) is never turned into an empty mask: ``segment``
+raises :class:`SegmentationError` (the original exception is its ``__cause__``) after counting the images
+in :attr:`Segmenter.errors` and recording :attr:`Segmenter.last_error`; the caller decides what to do
+(the rollout reuses the last good mask for a bounded time, then holds the arm). Inputs that break the
+contract above (wrong shape, dtype or number of prompts) are programming errors and raise
+``ValueError``; configuration errors (a missing model folder, an unknown colour) raise
+:class:`SegmenterConfigError` when the segmenter is built.
 
 In datasets the mask is stored as an ``image`` feature ``observation.images.<camera>_mask`` with three
 equal uint8 channels, 255 = target: see :func:`masks_to_dataset_images` and :func:`as_bool_masks`.
@@ -139,6 +143,10 @@ def masks_to_dataset_images(masks: np.ndarray) -> np.ndarray:
 # Interface
 
 
+class SegmentationError(RuntimeError):
+    """The segmenter raised while segmenting a batch (not "nothing found"); ``__cause__`` is the error."""
+
+
 class _RateLimitedWarning:
     """Log a warning at most once per ``interval_s`` seconds, counting the ones held back."""
 
@@ -164,16 +172,14 @@ class Segmenter(ABC):
 
     Attributes:
         images: images segmented so far (successful or not).
-        failures: images that got an all-False mask because nothing was found or segmentation raised.
-        errors: the part of ``failures`` caused by an exception.
+        failures: images in which nothing was found (all-False masks).
+        errors: images whose segmentation raised (:class:`SegmentationError`, no mask returned).
         last_error: ``"<ExceptionType>: <message>"`` of the latest exception, or None.
-
-    "Found nothing" and "raised" warnings are rate-limited separately.
     """
 
     kind: ClassVar[str]
     # Whether an all-False mask means "nothing found" (a failure) or is the intended output.
-    _empty_is_failure: ClassVar[bool] = True
+    empty_is_failure: ClassVar[bool] = True
 
     def __init__(self, warn_interval_s: float = 30.0):
         self.images = 0
@@ -181,7 +187,6 @@ class Segmenter(ABC):
         self.errors = 0
         self.last_error: str | None = None
         self._warn_missing = _RateLimitedWarning(warn_interval_s)
-        self._warn_error = _RateLimitedWarning(warn_interval_s)
 
     @property
     def config(self) -> dict[str, Any]:
@@ -207,7 +212,8 @@ class Segmenter(ABC):
             ``(B, H, W)`` numpy bool, True on the target; all False where nothing was found.
 
         Raises:
-            ValueError: if ``images`` or ``prompts`` break the contract (never for runtime failures).
+            SegmentationError: when the segmenter raised on this batch (counted in ``errors``).
+            ValueError: if ``images`` or ``prompts`` break the contract.
         """
         frames = as_uint8_images(images)
         batch = frames.shape[0]
@@ -227,16 +233,13 @@ class Segmenter(ABC):
             masks = np.asarray(self._segment(frames, prompt_list, given_masks), dtype=bool)
             if masks.shape != empty.shape:
                 raise RuntimeError(f"{type(self).__name__} returned masks of shape {masks.shape}")
-        except Exception as error:  # the control loop must keep going
-            self.failures += batch
+        except Exception as error:
             self.errors += batch
             self.last_error = f"{type(error).__name__}: {error}"
-            self._warn_error(
-                f"{type(self).__name__} raised on a batch of {batch} ({self.last_error}); "
-                f"returning empty masks ({self.failures} failed of {self.images} images so far)"
-            )
-            return empty
-        if self._empty_is_failure:
+            raise SegmentationError(
+                f"{type(self).__name__} raised on a batch of {batch} images ({self.last_error})"
+            ) from error
+        if self.empty_is_failure:
             missing = ~masks.reshape(batch, -1).any(axis=1)
             if missing.any():
                 self.failures += int(missing.sum())
@@ -263,7 +266,7 @@ class NoneSegmenter(Segmenter):
     """All-background masks, by design (no failure is counted): for policies run without fields."""
 
     kind = "none"
-    _empty_is_failure = False
+    empty_is_failure = False
 
     def _segment(self, frames, prompts, given_masks):
         return np.zeros(frames.shape[:3], dtype=bool)
@@ -273,7 +276,7 @@ class GroundTruthSegmenter(Segmenter):
     """Pass through the mask that comes with the observation (e.g. the simulator's ground truth).
 
     ``segment(images, prompts, given_masks=...)`` returns ``as_bool_masks(given_masks)``; a missing or
-    mis-shaped ``given_masks`` counts as an error (empty masks, warning), an empty one as a failure.
+    mis-shaped ``given_masks`` is an error (:class:`SegmentationError`), an empty one a failure.
     """
 
     kind = "ground_truth"

@@ -35,6 +35,15 @@ What happens in each case (all at rollout; training batches, which carry an acti
 - **Stale depth**: the same depth frame (byte-identical) for more than ``max_repeated_depth_frames``
   consecutive ticks (a frozen stream: real depth is never identical twice) makes the arm hold until a
   new frame arrives. ``0`` disables the check (noise-free simulated depth of a static scene repeats).
+- **Frozen colour**: the same RGB frame for more than ``max_repeated_rgb_frames`` ticks while the
+  depth changes (a stalled colour stream; the mask would describe an old scene): the arm holds.
+- **Segmentation fails or a depth frame has no point in the workspace box**: the segmentation and
+  observation steps reuse their last good mask / point cloud for ``fault_reuse_s`` seconds, then report
+  to the channel of this guard, which it publishes in each rollout transition, and the arm holds until
+  the input recovers (:mod:`lerobot_attention_dp3.robot.faults`). A segmenter error never becomes an
+  empty mask.
+- **Depth in another camera's unit**: the first rollout frame whose median depth is implausible for
+  the calibrated camera and workspace box is refused before the arm moves.
 - **Depth timestamp too old / camera lost / an exception in preprocessing or in the policy**: LeRobot
   raises inside ``lerobot-rollout`` (``read_latest_depth`` raises ``TimeoutError`` for a frame older
   than 500 ms) before any step of ours can act; the loop ends, LeRobot returns the arm to its start pose
@@ -79,15 +88,20 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from safetensors.torch import load_file
 from torch import Tensor
 
+from .faults import SAFETY_CHANNEL_KEY, log_to_rerun, reuse_ticks
+
 logger = logging.getLogger(__name__)
 
 GUARD_STEP = "attention_dp3_observation_guard"
 ACTION_STEP = "attention_dp3_action_safety"
+# The preprocessor steps whose reuse bounds count control ticks (registry names).
+PERCEPTION_STEPS = ("attention_dp3_segmentation_processor", "attention_dp3_observation_processor")
 DEFAULT_LIMIT_MARGIN = 0.05
 # Default speed limit: this share of each joint's training range per second.
 DEFAULT_RANGE_PER_SECOND = 1.0
 DEFAULT_FPS = 30.0
 DEFAULT_MAX_REPEATED_DEPTH_FRAMES = 10
+DEFAULT_MAX_REPEATED_RGB_FRAMES = 10
 DEFAULT_MIN_VALID_DEPTH_FRACTION = 0.05
 
 
@@ -108,11 +122,20 @@ class SafetyChannel:
     measured: Tensor | None = None
     measured_now: Tensor | None = None
 
+    def hold(self, reason: str) -> None:
+        """Hold the arm on this tick for ``reason`` too (the preprocessor's later steps report here)."""
+        self.hold_reason = reason if self.hold_reason is None else f"{self.hold_reason}; {reason}"
+
 
 # Channels opened by one step of a pair and not yet joined by the other, by role and channel id.
 _WAITING: dict[str, dict[str, deque[SafetyChannel]]] = {
     "guard": defaultdict(deque), "action": defaultdict(deque)
 }
+
+
+def _digest(frame: Tensor) -> bytes:
+    """A 16-byte fingerprint of a frame's bytes: equal only for byte-identical frames."""
+    return hashlib.blake2b(frame.detach().cpu().contiguous().numpy().tobytes(), digest_size=16).digest()
 
 
 def pair_channel(channel: str, role: str) -> SafetyChannel:
@@ -145,13 +168,12 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
     channel: str = "attention_dp3"
     max_repeated_depth_frames: int = DEFAULT_MAX_REPEATED_DEPTH_FRAMES
     min_valid_depth_fraction: float = DEFAULT_MIN_VALID_DEPTH_FRACTION
+    max_repeated_rgb_frames: int = DEFAULT_MAX_REPEATED_RGB_FRAMES
 
     def __post_init__(self):
-        if self.max_repeated_depth_frames < 0:
-            raise ValueError(
-                f"max_repeated_depth_frames={self.max_repeated_depth_frames}: give a tick count >= 0 "
-                "(0 disables)."
-            )
+        for name in ("max_repeated_depth_frames", "max_repeated_rgb_frames"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}={getattr(self, name)}: give a tick count >= 0 (0 disables).")
         if not 0.0 <= self.min_valid_depth_fraction < 1.0:
             raise ValueError(
                 f"min_valid_depth_fraction={self.min_valid_depth_fraction}: give a share of pixels in [0, 1)."
@@ -169,6 +191,7 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
             "channel": self.channel,
             "max_repeated_depth_frames": self.max_repeated_depth_frames,
             "min_valid_depth_fraction": self.min_valid_depth_fraction,
+            "max_repeated_rgb_frames": self.max_repeated_rgb_frames,
         }
 
     def transform_features(
@@ -180,6 +203,8 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
         self._good: dict[str, Any] = {}
         self._depth_digest: bytes | None = None
         self._repeats = 0
+        self._rgb_digest: bytes | None = None
+        self._rgb_repeats = 0
         self.shared.hold_reason = None
         self.shared.measured = None
         self.shared.measured_now = None
@@ -192,15 +217,31 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
                 f"lost depth frame: {valid:.1%} valid pixels in '{self.depth_key}' "
                 f"(min_valid_depth_fraction={self.min_valid_depth_fraction})"
             )
-        if self.max_repeated_depth_frames == 0:
+        if self.max_repeated_depth_frames == 0 and self.max_repeated_rgb_frames == 0:
             return None
-        digest = hashlib.blake2b(depth.detach().cpu().contiguous().numpy().tobytes(), digest_size=16).digest()
+        digest = _digest(depth)
         self._repeats = self._repeats + 1 if digest == self._depth_digest else 0
         self._depth_digest = digest
-        if self._repeats > self.max_repeated_depth_frames:
+        if self.max_repeated_depth_frames and self._repeats > self.max_repeated_depth_frames:
             return (
                 f"stale depth: '{self.depth_key}' unchanged for {self._repeats + 1} ticks "
                 f"(max_repeated_depth_frames={self.max_repeated_depth_frames})"
+            )
+        return None
+
+    def _rgb_fault(self, rgb) -> str | None:
+        """A colour stream frozen while depth moves on (the depth check passed on this tick)."""
+        if self.max_repeated_rgb_frames == 0:
+            return None
+        digest = _digest(torch.as_tensor(rgb))
+        depth_moved = self._repeats == 0
+        self._rgb_repeats = self._rgb_repeats + 1 if digest == self._rgb_digest and depth_moved else 0
+        self._rgb_digest = digest
+        if self._rgb_repeats > self.max_repeated_rgb_frames:
+            return (
+                f"frozen colour stream: '{self.rgb_key}' unchanged for {self._rgb_repeats + 1} ticks while "
+                f"the depth changed (max_repeated_rgb_frames={self.max_repeated_rgb_frames}); check the "
+                f"camera's colour stream (USB bandwidth, exposure settings)"
             )
         return None
 
@@ -214,6 +255,10 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
             )
         faults = []
         channel = self.shared
+        # The later steps of this pipeline (segmentation, point cloud) report their faults to the channel.
+        complementary = dict(self._current_transition.get(TransitionKey.COMPLEMENTARY_DATA) or {})
+        complementary[SAFETY_CHANNEL_KEY] = channel
+        self._current_transition[TransitionKey.COMPLEMENTARY_DATA] = complementary
         state = torch.as_tensor(observation[OBS_STATE])
         rows = state.reshape(-1, state.shape[-1]).detach().float().cpu()  # (B, S)
         finite = torch.isfinite(rows).all(dim=-1)
@@ -231,6 +276,8 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
         else:
             depth = torch.as_tensor(observation[self.depth_key])
             reason = self._depth_fault(depth)
+            if reason is None and self.rgb_key in observation:
+                reason = self._rgb_fault(observation[self.rgb_key])
             if reason is None:
                 self._good[self.depth_key] = depth
                 if self.rgb_key in observation:
@@ -380,6 +427,8 @@ class AttentionDP3ActionSafetyStep(PolicyActionProcessorStep):
         if not torch.equal(before, target):
             self.clamped += 1
         self._last = target.clone()
+        counters = {"holding": float(bool(hold.any())), "holds": self.holds, "clamped": self.clamped}
+        log_to_rerun("safety", counters)
         return target.to(device=action.device, dtype=action.dtype)
 
 
@@ -429,6 +478,7 @@ def make_safety_steps(
         channel=channel,
         max_repeated_depth_frames=config.safety_max_repeated_depth_frames,
         min_valid_depth_fraction=config.safety_min_valid_depth_fraction,
+        max_repeated_rgb_frames=config.safety_max_repeated_rgb_frames,
     )
     stats = (dataset_stats or {}).get(ACTION, {})
     explicit = [config.safety_joint_min, config.safety_joint_max, config.safety_max_speed]
@@ -453,11 +503,15 @@ def add_safety_to_checkpoint(
     fps: float = DEFAULT_FPS,
     max_repeated_depth_frames: int = DEFAULT_MAX_REPEATED_DEPTH_FRAMES,
     min_valid_depth_fraction: float = DEFAULT_MIN_VALID_DEPTH_FRACTION,
+    max_repeated_rgb_frames: int = DEFAULT_MAX_REPEATED_RGB_FRAMES,
+    fault_reuse_s: float | None = None,
 ) -> dict[str, Any]:
     """Insert (or replace) the two safety steps in a saved ``pretrained_model`` folder, in place.
 
     Limits not given are computed from the checkpoint's own action statistics (its unnormalizer's state
-    file). Returns the action step's config. The steps are built once to validate the values.
+    file). Returns the action step's config. The steps are built once to validate the values. The
+    segmentation and observation steps get the same control rate ``fps`` (and ``fault_reuse_s`` when
+    given), so their reuse bounds count the rollout's ticks.
     """
     checkpoint = Path(checkpoint)
     pre_path, post_path = checkpoint / "policy_preprocessor.json", checkpoint / "policy_postprocessor.json"
@@ -482,8 +536,14 @@ def add_safety_to_checkpoint(
         uuid.uuid4().hex,
     )
     guard = AttentionDP3ObservationGuardStep(
-        camera, channel, max_repeated_depth_frames, min_valid_depth_fraction
+        camera, channel, max_repeated_depth_frames, min_valid_depth_fraction, max_repeated_rgb_frames
     )
+    reuse_ticks(fault_reuse_s if fault_reuse_s is not None else 0.0, fps)  # validates both
+    for step in pre["steps"]:
+        if step.get("registry_name") in PERCEPTION_STEPS:
+            step["config"]["fps"] = fps
+            if fault_reuse_s is not None:
+                step["config"]["fault_reuse_s"] = fault_reuse_s
     action_step = AttentionDP3ActionSafetyStep(**limits, fps=fps, channel=channel)
     pre["steps"] = [s for s in pre["steps"] if s.get("registry_name") != GUARD_STEP]
     rename_at = next(
@@ -521,10 +581,17 @@ def main(argv: list[str] | None = None) -> None:
                         help="identical depth frames in a row before the arm holds (0 disables)")
     parser.add_argument("--min-valid-depth-fraction", type=float, default=DEFAULT_MIN_VALID_DEPTH_FRACTION,
                         help="share of valid depth pixels below which a frame counts as lost")
+    parser.add_argument("--max-repeated-rgb-frames", type=int, default=DEFAULT_MAX_REPEATED_RGB_FRAMES,
+                        help="identical colour frames in a row, while depth changes, before the arm holds "
+                             "(0 disables)")
+    parser.add_argument("--fault-reuse-s", type=float,
+                        help="seconds a last good mask or point cloud stands in for a failed one before "
+                             "the arm holds (default: keep the checkpoint's)")
     args = parser.parse_args(argv)
     limits = add_safety_to_checkpoint(
         args.checkpoint, args.joint_min, args.joint_max, args.limit_margin, args.max_speed, args.fps,
-        args.max_repeated_depth_frames, args.min_valid_depth_fraction,
+        args.max_repeated_depth_frames, args.min_valid_depth_fraction, args.max_repeated_rgb_frames,
+        args.fault_reuse_s,
     )
     print(f"fps: {limits['fps']:g}")
     for name in ("joint_min", "joint_max", "max_speed"):

@@ -41,6 +41,7 @@ from lerobot_attention_dp3.perception.segmentation import (
     DEFAULT_DETECTOR,
     DEFAULT_SAM,
     HSV_COLORS,
+    SegmentationError,
     Segmenter,
     SegmenterConfigError,
     make_segmenter,
@@ -299,13 +300,14 @@ def annotate_dataset(
         frame_index, masks = [], []
         for first in range(start, end, batch_size):
             frames, indices, tasks = reader.read(episode, range(first, min(first + batch_size, end)))
-            errors = segmenter.errors
-            masks.append(segmenter.segment(frames, [prompt] * len(tasks) if prompt is not None else tasks))
-            if segmenter.errors > errors:
+            prompts = [prompt] * len(tasks) if prompt is not None else tasks
+            try:
+                masks.append(segmenter.segment(frames, prompts))
+            except SegmentationError as error:
                 raise AnnotationError(
                     f"segmentation failed in episode {episode} ({segmenter.last_error}); finished episodes "
                     f"are kept in {work}: fix the cause and rerun the same command to resume"
-                )
+                ) from error
             frame_index.append(indices)
             progress.update(len(tasks))
         _write_episode(_episode_file(work, episode), np.concatenate(frame_index), np.concatenate(masks))

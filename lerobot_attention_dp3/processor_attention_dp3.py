@@ -92,8 +92,9 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
     ``depth.unit_m``, is implausibly near or far for this camera and workspace box (a depth unit of
     another camera model).
 
-    On CPU, outputs are cached per distinct (depth, mask) frame (``cache_frames`` entries, LRU), so
-    repeated epochs over a dataset pay for the geometry once.
+    On CPU, the outputs of training batches are cached per distinct (depth, mask) frame
+    (``cache_frames`` entries, LRU), so repeated epochs over a dataset pay for the geometry once.
+    Rollout frames are never cached: a live camera never repeats a frame, and the cache would only grow.
     """
 
     camera: str = "front"
@@ -348,7 +349,7 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         clouds, fields = [], []
         for i in range(flat_depth.shape[0]):
             mask_i = None if flat_masks is None else flat_masks[i]
-            key = self._cache_key(flat_depth[i], mask_i)
+            key = self._cache_key(flat_depth[i], mask_i) if training else None
             if key is not None and key in self._cache:
                 self._cache.move_to_end(key)
                 cloud, field_i = self._cache[key]

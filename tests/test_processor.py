@@ -183,14 +183,18 @@ def test_dp3_step_has_no_fields_and_needs_no_mask(calib, frame):
     assert OBS_ATTENTION_FIELDS not in out and out[OBS_POINT_CLOUD].shape == (1, 256, 3)
 
 
-def test_cache_returns_identical_output(calib, frame):
+def test_cache_returns_identical_output_in_training_and_stays_empty_at_rollout(calib, frame):
     step = make_step(calib, cache_frames=8)
-    obs = rollout_obs(frame)
-    first = run(step, {k: v.clone() for k, v in obs.items()})
+    obs = {k: v.unsqueeze(1) for k, v in rollout_obs(frame).items()}
+    action = torch.zeros(1, 16, 6)
+    first = run(step, {k: v.clone() for k, v in obs.items()}, action=action)
     assert len(step._cache) == 1
-    second = run(step, {k: v.clone() for k, v in obs.items()})
+    second = run(step, {k: v.clone() for k, v in obs.items()}, action=action)
     assert len(step._cache) == 1
     assert torch.equal(first[OBS_POINT_CLOUD], second[OBS_POINT_CLOUD])
+    at_rollout = run(step, rollout_obs(frame))  # live frames never repeat: nothing is cached
+    assert len(step._cache) == 1
+    assert torch.equal(at_rollout[OBS_POINT_CLOUD][0], first[OBS_POINT_CLOUD][0, 0])
 
 
 def test_calibration_camera_must_match(calib):

@@ -9,288 +9,51 @@ stand in for the SO-101's six motors (the bus mock is an ideal servo: present po
 Ticks are driven either by LeRobot's ``lerobot-rollout`` entry point itself (base strategy, sync
 inference, real flags) or, to place faults on exact ticks, by LeRobot's per-tick functions in the order
 ``BaseStrategy.run`` calls them: ``robot.get_observation`` -> ``_process_observation_and_notify`` ->
-``send_next_action``. The camera is a stand-in class for ``RealSenseCamera`` (pyrealsense2 is not
-installed) with its ``read_latest`` / ``read_latest_depth`` contract: uint16 ``(H, W, 1)`` depth and a
-``TimeoutError`` for a frame older than 500 ms.
+``send_next_action``. The fake robot and camera are in ``tests/fake_so101.py``.
 """
 
 import json
 import math
-import os
-import subprocess
 import sys
-from contextlib import contextmanager
 from pathlib import Path
-from unittest.mock import MagicMock, patch
 
 import numpy as np
 import pytest
 from safetensors.torch import load_file
 
 import lerobot_attention_dp3  # noqa: F401  (registers the policy and its steps)
-from lerobot_attention_dp3.perception.calibration import CameraCalibration, CameraIntrinsics
-from lerobot_attention_dp3.robot.configure import configure_checkpoint
-from lerobot_attention_dp3.robot.safety import ACTION_STEP, GUARD_STEP, add_safety_to_checkpoint
-from lerobot_attention_dp3.tools.synthetic import TASK, Scene, make_calibration, render
+from lerobot_attention_dp3.robot.safety import ACTION_STEP, GUARD_STEP
+from tests.fake_so101 import (
+    MOTORS,
+    TASK,
+    Ticks,
+    as_array,
+    build_context,
+    fake_hardware,
+    make_robot_checkpoint,
+    robot_flags,
+    safety_limits,
+)
 
 pytestmark = pytest.mark.slow
 
-MOTORS = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper"]
 N_ACTION_STEPS = 8  # the config's default: a new chunk every 8 ticks
 MAX_REPEATED_DEPTH = 3
 MAX_REPEATED_RGB = 2
-BIN = Path(sys.executable).parent
-
-
-def rollout_calibration() -> CameraCalibration:
-    """The synthetic camera with its depth stream at the colour size, as LeRobot's RealSense gives it."""
-    calib = make_calibration()
-    scale = calib.color.width / calib.depth.width
-    K = calib.depth.K.copy()
-    K[:2] *= scale
-    depth = CameraIntrinsics(calib.color.width, calib.color.height, K, calib.depth.dist)
-    return CameraCalibration(
-        calib.camera, calib.color, depth, calib.depth_unit_m, calib.T_color_depth, calib.T_base_color
-    )
 
 
 @pytest.fixture(scope="module")
 def checkpoint(synthetic_dataset, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("rollout_train") / "run"
-    script = BIN / "lerobot-train"
-    cmd = [str(script)] if script.exists() else [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
-    cmd += [
-        "--policy.type=attention_dp3", f"--policy.calibration_file={synthetic_dataset / 'calibration.json'}",
-        "--policy.workspace_min=[0.0,-0.3,0.002]", "--policy.workspace_max=[0.45,0.3,0.3]",
-        "--policy.unet_preset=tiny", "--policy.num_points=256", "--policy.num_inference_steps=4",
-        "--dataset.repo_id=local/synthetic_rgbd", f"--dataset.root={synthetic_dataset}",
-        "--policy.push_to_hub=false", "--policy.device=cpu", f"--output_dir={out}", "--steps=2",
-        "--batch_size=4", "--num_workers=0", "--save_freq=2",
-    ]
-    env = dict(
-        os.environ, HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", WANDB_MODE="disabled", TQDM_DISABLE="1"
+    return make_robot_checkpoint(
+        synthetic_dataset, tmp_path_factory.mktemp("rollout_train"), MAX_REPEATED_DEPTH, MAX_REPEATED_RGB
     )
-    result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
-    calib_file = out.parent / "rollout_camera.json"
-    rollout_calibration().save(calib_file)
-    robot_ckpt = configure_checkpoint(
-        out / "checkpoints" / "000002" / "pretrained_model", out.parent / "robot_ckpt", calib_file,
-        mask_source="hsv", segmenter={"color": "purple"},
-    )
-    add_safety_to_checkpoint(
-        robot_ckpt, max_repeated_depth_frames=MAX_REPEATED_DEPTH, max_repeated_rgb_frames=MAX_REPEATED_RGB
-    )
-    return robot_ckpt
-
-
-def safety_limits(checkpoint: Path) -> dict[str, np.ndarray]:
-    post = json.loads((checkpoint / "policy_postprocessor.json").read_text())
-    config = next(s["config"] for s in post["steps"] if s["registry_name"] == ACTION_STEP)
-    limits = {k: np.array(config[k]) for k in ("joint_min", "joint_max", "max_speed")}
-    limits["max_step"] = limits["max_speed"] / config["fps"]
-    return limits
-
-
-class FakeBus:
-    """The parts of LeRobot's MagicMock bus pattern we need, plus an ideal servo (present = last goal)."""
-
-    def __init__(self, motors, start: np.ndarray):
-        self.mock = MagicMock(name="FeetechMotorsBus")
-        self.mock.motors = motors
-        self.mock.is_connected = False
-        self.start = start
-        self.present = dict(zip(MOTORS, start.tolist(), strict=True))
-        self.nan_reads = 0  # the next this-many reads return NaN for elbow_flex
-
-        def connect(*args, **kwargs):
-            self.mock.is_connected = True
-
-        def disconnect(disable_torque=True):
-            self.mock.is_connected = False
-
-        def sync_read(name, *args, **kwargs):
-            assert name == "Present_Position"
-            values = dict(self.present)
-            if self.nan_reads:
-                self.nan_reads -= 1
-                values["elbow_flex"] = math.nan
-            return values
-
-        def sync_write(name, values, *args, **kwargs):
-            assert name == "Goal_Position"
-            self.present.update(values)
-
-        @contextmanager
-        def torque_disabled(*args, **kwargs):
-            yield
-
-        self.mock.connect.side_effect = connect
-        self.mock.disconnect.side_effect = disconnect
-        self.mock.sync_read.side_effect = sync_read
-        self.mock.sync_write.side_effect = sync_write
-        self.mock.torque_disabled.side_effect = torque_disabled
-
-    def goals(self) -> list[dict[str, float]]:
-        return [c.args[1] for c in self.mock.sync_write.call_args_list if c.args[0] == "Goal_Position"]
-
-
-class Frames:
-    """What the fake RealSense serves: rendered RGB-D with 1 mm sensor noise, or a scripted fault."""
-
-    def __init__(self):
-        self.calib = rollout_calibration()
-        self.scene = Scene.sample(np.random.default_rng(3), 2)
-        self.base = render(self.scene, self.calib)
-        self.rng = np.random.default_rng(0)
-        self.mode = "ok"  # ok | frozen | frozen_rgb | blank | stalled
-        self.target_visible = True  # False: the colour image shows no target (the cube painted grey)
-        self.depth = self._noisy()
-        self.rgb = self._noisy_rgb()
-
-    def _noisy(self) -> np.ndarray:
-        depth = self.base["depth"].astype(np.int32)
-        noise = self.rng.integers(-1, 2, size=depth.shape) * (depth > 0)
-        return (depth + noise).astype(np.uint16)
-
-    def _noisy_rgb(self) -> np.ndarray:
-        rgb = self.base["rgb"] if self.target_visible else np.full_like(self.base["rgb"], 128)
-        noise = self.rng.integers(-1, 2, size=rgb.shape)
-        return np.clip(rgb.astype(np.int16) + noise, 0, 255).astype(np.uint8)
-
-    def next_rgb(self) -> np.ndarray:
-        if self.mode in ("ok", "blank"):
-            self.rgb = self._noisy_rgb()
-        return self.rgb
-
-    def next_depth(self) -> np.ndarray:
-        if self.mode in ("ok", "frozen_rgb"):
-            self.depth = self._noisy()
-        elif self.mode == "blank":
-            return np.zeros_like(self.depth)
-        return self.depth
-
-
-class FakeRealSenseCamera:
-    """Stands in for ``lerobot.cameras.realsense.camera_realsense.RealSenseCamera``."""
-
-    frames: Frames
-
-    def __init__(self, config):
-        self.config = config
-        self.width, self.height, self.fps = config.width, config.height, config.fps
-        self.use_rgb, self.use_depth = config.use_rgb, config.use_depth
-        self.is_connected = False
-
-    def connect(self, warmup: bool = True):
-        self.is_connected = True
-
-    def disconnect(self):
-        self.is_connected = False
-
-    def _check_age(self, max_age_ms):
-        if self.frames.mode == "stalled":
-            raise TimeoutError(f"{self} latest frame is too old: 600.0 ms (max allowed: {max_age_ms} ms).")
-
-    def read_latest(self, max_age_ms: int = 500):
-        self._check_age(max_age_ms)
-        return self.frames.next_rgb()
-
-    def read_latest_depth(self, max_age_ms: int = 500):
-        self._check_age(max_age_ms)
-        return self.frames.next_depth()
 
 
 @pytest.fixture
 def hardware(checkpoint):
-    """Patches LeRobot's SO-101 bus and RealSense class; yields ({"bus": FakeBus}, frames).
-
-    The arm starts in the middle of the checkpoint's joint limits.
-    """
-    frames = Frames()
-    holder = {}
-    limits = safety_limits(checkpoint)
-    start = (limits["joint_min"] + limits["joint_max"]) / 2
-
-    def make_bus(*args, **kwargs):
-        holder["bus"] = FakeBus(kwargs["motors"], start)
-        return holder["bus"].mock
-
-    camera_class = type("FakeRealSenseCamera", (FakeRealSenseCamera,), {"frames": frames})
-    with (
-        patch("lerobot.robots.so_follower.so_follower.FeetechMotorsBus", side_effect=make_bus),
-        patch("lerobot.cameras.realsense.camera_realsense.RealSenseCamera", camera_class),
-    ):
-        yield holder, frames
-
-
-def robot_flags(tmp_path: Path) -> list[str]:
-    return [
-        "--robot.type=so101_follower", "--robot.port=/dev/null", "--robot.id=test_arm",
-        f"--robot.calibration_dir={tmp_path / 'calib'}",
-        "--robot.cameras={front: {type: intelrealsense, serial_number_or_name: '0123456789', "
-        "width: 160, height: 120, fps: 30, use_depth: true}}",
-    ]
-
-
-def build_context(checkpoint: Path, tmp_path: Path, monkeypatch):
-    """LeRobot's RolloutConfig and build_rollout_context, parsed from lerobot-rollout's own flags."""
-    from threading import Event
-
-    import lerobot.cameras.realsense  # registers the camera and robot config types
-    import lerobot.robots.so_follower  # noqa: F401
-    from lerobot.configs import parser
-    from lerobot.rollout import RolloutConfig, build_rollout_context
-
-    @parser.wrap()
-    def parse(cfg: RolloutConfig) -> RolloutConfig:
-        return cfg
-
-    args = [f"--policy.path={checkpoint}", *robot_flags(tmp_path), f"--task={TASK}", "--device=cpu",
-            "--fps=30", "--return_to_initial_position=false"]
-    monkeypatch.setattr(sys, "argv", ["lerobot-rollout", *args])
-    return build_rollout_context(parse(), Event())
-
-
-class Ticks:
-    """Drives ticks exactly as ``BaseStrategy.run`` does, and records chunk sampling and guard holds."""
-
-    def __init__(self, ctx):
-        from lerobot.rollout.configs import BaseStrategyConfig
-        from lerobot.rollout.strategies import BaseStrategy
-
-        self.ctx = ctx
-        self.strategy = BaseStrategy(BaseStrategyConfig())
-        self.strategy.setup(ctx)
-        self.tick = 0
-        self.chunk_ticks: list[int] = []
-        policy = ctx.policy.policy
-        original = policy.predict_action_chunk
-
-        def counted(*args, **kwargs):
-            self.chunk_ticks.append(self.tick)
-            return original(*args, **kwargs)
-
-        policy.predict_action_chunk = counted
-        self.guard = next(s for s in ctx.policy.preprocessor.steps if type(s).__name__.endswith("GuardStep"))
-        self.action_step = ctx.policy.postprocessor.steps[-1]
-
-    def run(self, count: int) -> None:
-        from lerobot.rollout.strategies.core import send_next_action
-
-        for _ in range(count):
-            robot = self.ctx.hardware.robot_wrapper
-            obs = robot.get_observation()
-            processed = self.strategy._process_observation_and_notify(self.ctx.processors, obs)
-            send_next_action(processed, obs, self.ctx, self.strategy._interpolator)
-            self.tick += 1
-
-    def teardown(self) -> None:
-        self.strategy.teardown(self.ctx)
-
-
-def as_array(goal: dict[str, float]) -> np.ndarray:
-    return np.array([goal[m] for m in MOTORS])
+    """The fake SO-101 and RealSense (see tests/fake_so101.py): yields ({"bus": FakeBus}, frames)."""
+    with fake_hardware(checkpoint) as hw:
+        yield hw
 
 
 def assert_safe(goals: list[dict[str, float]], limits: dict[str, np.ndarray], start: np.ndarray) -> None:
@@ -331,7 +94,7 @@ def test_actions_reach_the_bus_in_motor_order_within_limits_at_chunk_cadence(
     checkpoint, hardware, tmp_path, monkeypatch
 ):
     holder, _ = hardware
-    ticks = Ticks(build_context(checkpoint, tmp_path, monkeypatch))
+    ticks = Ticks(build_context(checkpoint, tmp_path))
     bus = holder["bus"]
     sent = []
     step_action = ticks.action_step.action
@@ -358,7 +121,7 @@ def test_actions_reach_the_bus_in_motor_order_within_limits_at_chunk_cadence(
 @pytest.mark.parametrize("fault", ["nan_state", "blank_depth", "frozen_depth", "frozen_rgb"])
 def test_bad_frames_hold_the_arm(fault, checkpoint, hardware, tmp_path, monkeypatch):
     holder, frames = hardware
-    ticks = Ticks(build_context(checkpoint, tmp_path, monkeypatch))
+    ticks = Ticks(build_context(checkpoint, tmp_path))
     bus = holder["bus"]
     ticks.run(5)
     held_at = as_array(bus.present)
@@ -392,7 +155,7 @@ def test_segmentation_faults_reuse_the_mask_then_hold_until_it_recovers(
     from lerobot_attention_dp3.perception.segmentation import HsvSegmenter
 
     holder, frames = hardware
-    ticks = Ticks(build_context(checkpoint, tmp_path, monkeypatch))
+    ticks = Ticks(build_context(checkpoint, tmp_path))
     segmentation = next(s for s in ticks.ctx.policy.preprocessor.steps if hasattr(s, "mask_fault"))
     segmentation.mask_fault.max_ticks = 3
     if fault == "segmenter_error":
@@ -429,7 +192,7 @@ def test_policy_exception_ends_stock_rollout_and_holds_with_the_wrapper(
     from lerobot_attention_dp3.robot.rollout import make_holding
 
     holder, _ = hardware
-    ctx = build_context(checkpoint, tmp_path, monkeypatch)
+    ctx = build_context(checkpoint, tmp_path)
     ticks = Ticks(ctx)
     counted = ctx.policy.policy.predict_action_chunk
 
@@ -462,7 +225,7 @@ def test_lost_camera_frame_holds_with_the_wrapper(checkpoint, hardware, tmp_path
     from lerobot_attention_dp3.robot.rollout import make_holding
 
     holder, frames = hardware
-    ctx = build_context(checkpoint, tmp_path, monkeypatch)
+    ctx = build_context(checkpoint, tmp_path)
     stock_robot = ctx.hardware.robot_wrapper
     make_holding(ctx)
     ticks = Ticks(ctx)
@@ -514,3 +277,23 @@ def test_rollout_command_runs_the_arm_and_releases_torque(entry, checkpoint, har
     assert_safe(goals[:policy_ticks], safety_limits(checkpoint), bus.start)
     np.testing.assert_allclose(as_array(goals[-1]), bus.start, atol=1e-6)
     bus.mock.disconnect.assert_called_once_with(True)
+
+
+def test_soak_miniature_holds_every_fault_within_its_bound_and_recovers(checkpoint, tmp_path):
+    """benchmarks/soak_rollout.py in miniature: each fault of the schedule once, in about 500 ticks."""
+    from tests.fake_so101 import FAULTS, soak
+
+    report = soak(checkpoint, tmp_path, ticks=70 * len(FAULTS), fault_every=70)
+    assert report["exception"] is None, report["exception"]
+    assert [f["kind"] for f in report["faults"]] == list(FAULTS)
+    for fault in report["faults"]:
+        assert fault["held_within_bound"], fault
+        assert fault["recovery_ticks"] <= 1, fault  # the arm goes on at once when the input is back
+    assert report["spurious_holds"] == []
+    reasons = {f["kind"]: " ".join(f["reasons"]) for f in report["faults"]}
+    assert "lost depth frame" in reasons["lost_frames"] and "stale depth" in reasons["frozen_depth"]
+    assert "frozen colour stream" in reasons["frozen_rgb"]
+    assert "no target found" in reasons["empty_mask"]
+    assert "CUDA out of memory (injected)" in reasons["segmenter_error"]
+    assert "non-finite 'observation.state'" in reasons["nan_state"]
+    assert "lost depth frame" in reasons["camera_unplugged"]  # the wrapper's zeroed depth

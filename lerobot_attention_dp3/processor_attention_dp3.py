@@ -484,8 +484,9 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
 
     Faults at rollout (:mod:`lerobot_attention_dp3.robot.faults`): when the segmenter finds no target in
     an image (counted in ``failures``) or raises (``errors``), the last good mask stands in for up to
-    ``fault_reuse_s`` seconds at the control rate ``fps``; past that the arm holds through the
-    pipeline's safety steps until a mask is found again (while failing, every tick is segmented). An
+    ``fault_reuse_s`` seconds at the control rate ``fps``; past that (at once while no mask was ever
+    found) the arm holds through the pipeline's safety steps until a mask is found again (while
+    failing, every tick is segmented). An
     error is never turned into an empty mask: with no good mask to reuse, or no safety steps to hold
     with, it raises :class:`SegmentationError`. Nothing found with no safety steps gives the empty mask
     (all-background fields). In training every segmenter error raises.

@@ -90,6 +90,24 @@ def test_checkpoint_has_the_safety_steps(checkpoint):
     assert limits["joint_min"][5] == pytest.approx(-0.05) and limits["joint_max"][5] == pytest.approx(1.05)
 
 
+def test_safety_retune_sets_the_reuse_bounds_of_the_perception_steps(checkpoint, tmp_path):
+    import shutil
+
+    from lerobot_attention_dp3.robot.safety import PERCEPTION_STEPS
+    from lerobot_attention_dp3.robot.safety import main as safety_main
+
+    def perception(folder):
+        pre = json.loads((folder / "policy_preprocessor.json").read_text())
+        return [s["config"] for s in pre["steps"] if s["registry_name"] in PERCEPTION_STEPS]
+
+    assert [(c["fps"], c["fault_reuse_s"]) for c in perception(checkpoint)] == [(30.0, 1.0)] * 2
+    copy = shutil.copytree(checkpoint, tmp_path / "retuned")
+    safety_main(["--checkpoint", str(copy), "--fps", "15", "--fault-reuse-s", "0.5"])
+    assert [(c["fps"], c["fault_reuse_s"]) for c in perception(copy)] == [(15.0, 0.5)] * 2
+    guard = json.loads((copy / "policy_preprocessor.json").read_text())["steps"][1]["config"]
+    assert guard["max_repeated_rgb_frames"] == 10
+
+
 def test_actions_reach_the_bus_in_motor_order_within_limits_at_chunk_cadence(
     checkpoint, hardware, tmp_path, monkeypatch
 ):

@@ -390,7 +390,8 @@ def soak(
                         report["spurious_holds"].append({"tick": tick, "reason": reason})
                     else:
                         active["held"].append(tick)
-                        if reason not in active["reasons"]:
+                        # Each new cause once (its first words), not every tick's wording of it.
+                        if not active["reasons"] or active["reasons"][-1].split()[:4] != reason.split()[:4]:
                             active["reasons"].append(reason)
                 if active is not None and tick >= active["end"] and not held:
                     first = active["held"][0] if active["held"] else None

@@ -5,7 +5,13 @@ import json
 
 import pytest
 
-from lerobot_attention_dp3.sim.benchmark import main, mask_condition, wilson_interval
+from lerobot_attention_dp3.sim.benchmark import (
+    claims_markdown,
+    main,
+    mask_condition,
+    paper_claims,
+    wilson_interval,
+)
 from lerobot_attention_dp3.sim.outcomes import OUTCOMES
 
 
@@ -13,6 +19,34 @@ def test_wilson_interval_hand_values():
     assert wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
     assert wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
     assert wilson_interval(50, 50) == pytest.approx((0.9287, 1.0), abs=1e-4)
+
+
+def summary_of(rates: dict[int, tuple[int, int]]) -> dict:
+    """A summarise()-shaped entry: successes / episodes per level."""
+    return {"levels": {str(level): {"successes": s, "episodes": n, "success_rate": s / n}
+                       for level, (s, n) in rates.items()}}
+
+
+def test_paper_claims_pool_levels_4_and_5_with_fisher_exact():
+    dp3 = summary_of({0: (40, 50), 4: (20, 50), 5: (15, 50)})  # pooled 35/100, drops 0.50
+    attention = summary_of({0: (42, 50), 4: (36, 50), 5: (37, 50)})  # pooled 73/100, drops 0.10
+    claims = paper_claims({"dp3": dp3, "attention_dp3": attention})
+    assert claims["pooled"] == {"dp3": {"successes": 35, "episodes": 100},
+                                "attention_dp3": {"successes": 73, "episodes": 100}}
+    assert claims["difference"] == pytest.approx(0.38)
+    assert claims["drop_0_to_5"] == pytest.approx({"dp3": 0.5, "attention_dp3": 0.1})
+    assert claims["ahead_by_margin"] and claims["robust_to_clutter"]
+    assert claims["fisher_p_two_sided"] < 1e-6
+    text = claims_markdown(claims)
+    assert "73/100 against dp3 35/100: difference +0.38" in text and text.count("holds") == 2
+    # A small 2x2 table, by hand: [[3, 1], [1, 3]] gives p = 34/70.
+    small = paper_claims({"dp3": summary_of({0: (1, 2), 4: (1, 2), 5: (0, 2)}),
+                          "attention_dp3": summary_of({0: (2, 2), 4: (2, 2), 5: (1, 2)})})
+    assert small["fisher_p_two_sided"] == pytest.approx(34 / 70)
+    assert small["ahead_by_margin"]  # +0.50 >= 0.15
+    assert not small["robust_to_clutter"]  # attention loses 0.5 from 0 to 5
+    assert paper_claims({"attention_dp3": attention}) is None
+    assert paper_claims({"dp3": summary_of({0: (1, 2)}), "attention_dp3": summary_of({0: (1, 2)})}) is None
 
 
 def test_mask_conditions():

@@ -232,6 +232,68 @@ def summarise(results: dict[str, dict], levels: list[int]) -> dict:
     return summary
 
 
+# The paper's claim under clutter: attention_dp3 ahead of dp3 by at least this much at 4-5 distractors
+# (pooled), and losing at most MAX_DROP from 0 to 5 distractors while dp3 loses more.
+CLAIM_MARGIN = 0.15
+MAX_DROP = 0.10
+HEAVY_LEVELS = (4, 5)
+
+
+def paper_claims(summary: dict, baseline: str = "dp3", policy: str = "attention_dp3") -> dict | None:
+    """The paper's clutter claims tested on a :func:`summarise` result, or None without both runs or
+    without levels 0, 4 and 5.
+
+    Returns the pooled successes at 4-5 distractors of both runs, their difference, the two-sided
+    Fisher exact test of the 2x2 table (scipy), each run's drop from 0 to 5 distractors, and whether each
+    claim holds.
+    """
+    from scipy.stats import fisher_exact
+
+    if baseline not in summary or policy not in summary:
+        return None
+    rows = {name: summary[name]["levels"] for name in (baseline, policy)}
+    if any(str(level) not in r for r in rows.values() for level in (0, *HEAVY_LEVELS)):
+        return None
+    pooled = {
+        name: tuple(sum(r[str(lv)][key] for lv in HEAVY_LEVELS) for key in ("successes", "episodes"))
+        for name, r in rows.items()
+    }
+    (a, n_a), (b, n_b) = pooled[policy], pooled[baseline]
+    p_value = float(fisher_exact([[a, n_a - a], [b, n_b - b]]).pvalue)
+    difference = a / n_a - b / n_b
+    drop = {name: r["0"]["success_rate"] - r["5"]["success_rate"] for name, r in rows.items()}
+    return {
+        "baseline": baseline,
+        "policy": policy,
+        "pooled_levels": list(HEAVY_LEVELS),
+        "pooled": {name: {"successes": s_, "episodes": n} for name, (s_, n) in pooled.items()},
+        "difference": difference,
+        "fisher_p_two_sided": p_value,
+        "ahead_by_margin": difference >= CLAIM_MARGIN,
+        "drop_0_to_5": drop,
+        "robust_to_clutter": drop[policy] <= MAX_DROP and drop[baseline] > drop[policy],
+    }
+
+
+def claims_markdown(claims: dict) -> str:
+    """A few lines of markdown stating the :func:`paper_claims` result."""
+    lines = ["", "The paper's claims under clutter:", ""]
+    pooled, base, attn = claims["pooled"], claims["baseline"], claims["policy"]
+    counts = {name: f"{pooled[name]['successes']}/{pooled[name]['episodes']}" for name in (base, attn)}
+    lines.append(
+        f"- At 4-5 distractors pooled, {attn} {counts[attn]} against {base} {counts[base]}: difference "
+        f"{claims['difference']:+.2f} (claim: >= +{CLAIM_MARGIN:.2f}; "
+        f"{'holds' if claims['ahead_by_margin'] else 'not shown'}), two-sided Fisher exact p = "
+        f"{claims['fisher_p_two_sided']:.3g}."
+    )
+    lines.append(
+        f"- Drop from 0 to 5 distractors: {attn} {claims['drop_0_to_5'][attn]:+.2f}, {base} "
+        f"{claims['drop_0_to_5'][base]:+.2f} (claim: {attn} loses <= {MAX_DROP:.2f} and less than {base}; "
+        f"{'holds' if claims['robust_to_clutter'] else 'not shown'})."
+    )
+    return "\n".join(lines) + "\n"
+
+
 def markdown_table(summary: dict, levels: list[int]) -> str:
     header = "| policy / masks | " + " | ".join(f"{level} distractors" for level in levels) + " | mean |"
     lines = [header, "|" + "---|" * (len(levels) + 2)]
@@ -308,8 +370,10 @@ def run(args: argparse.Namespace) -> dict:
             results[name] = evaluate_variant(checkpoint, mask, eval_file, args)
     summary = summarise(results, args.levels)
     meta = {k: v for k, v in vars(args).items() if k not in ("func", "output")}  # no machine paths
-    (output / "results.json").write_text(json.dumps({"config": meta, "results": summary}, indent=2) + "\n")
-    table = markdown_table(summary, args.levels)
+    results_json = {"config": meta, "results": summary, "paper_claims": paper_claims(summary)}
+    (output / "results.json").write_text(json.dumps(results_json, indent=2) + "\n")
+    claims = paper_claims(summary)
+    table = markdown_table(summary, args.levels) + (claims_markdown(claims) if claims else "")
     (output / "results.md").write_text(table)
     plot(summary, args.levels, output / "clutter.png")
     if curves:

@@ -48,7 +48,7 @@ def log_to_rerun(entity: str, counters: dict[str, float]) -> None:
         rr.log(f"attention_dp3/{entity}/{name}", rr.Scalars(float(value)))
 
 
-def reuse_ticks(reuse_s: float, fps: float) -> int:
+def reuse_ticks(reuse_s: float, fps: float) -> float:
     """Control ticks in ``reuse_s`` seconds at ``fps`` Hz (``inf`` seconds: never hold)."""
     if not reuse_s >= 0 or not fps > 0:
         raise ValueError(

@@ -41,7 +41,7 @@ from .configuration_attention_dp3 import (
 from .perception import geometry
 from .perception.calibration import CameraCalibration
 from .perception.segmentation import SegmentationError
-from .robot.faults import SAFETY_CHANNEL_KEY, StaleInput, reuse_ticks, safety_channel
+from .robot.faults import NO_SAFETY_STEPS, SAFETY_CHANNEL_KEY, StaleInput, reuse_ticks, safety_channel
 
 logger = logging.getLogger(__name__)
 
@@ -386,15 +386,10 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         fault = self.cloud_fault
         if self._empty_reason is None:
             fault.recover(self._tick)
-        elif fault.fail(self._tick, self._empty_reason):
-            return
-        elif channel is None:
-            raise EmptyPointCloudError(
-                f"'{self.depth_key}': {fault.hold(self._tick)}. There are no safety steps to hold the arm "
-                "with (rollout_safety), so the rollout stops."
-            )
-        else:
-            channel.hold(fault.hold(self._tick))
+        elif not fault.fail(self._tick, self._empty_reason):
+            reason = fault.hold(self._tick, channel)
+            if channel is None:
+                raise EmptyPointCloudError(f"'{self.depth_key}': {reason}. {NO_SAFETY_STEPS}")
 
     def _check_rollout_depth_unit(self, depth: Tensor, unit_m: float) -> None:
         """Refuse a first rollout frame whose median depth is implausible for this camera and box.
@@ -628,14 +623,10 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
 
     def _hold(self, channel, error: SegmentationError | None) -> None:
         """Past the reuse bound: hold the arm through ``channel``, or raise when there is none."""
-        if channel is not None:
-            channel.hold(self.mask_fault.hold(self._tick))
-        elif error is not None:
-            reason = self.mask_fault.hold(self._tick)
-            raise SegmentationError(
-                f"{reason}. There are no safety steps to hold the arm with (rollout_safety), so the rollout "
-                "stops."
-            ) from error
+        if channel is not None or error is not None:
+            reason = self.mask_fault.hold(self._tick, channel)
+            if channel is None:
+                raise SegmentationError(f"{reason}. {NO_SAFETY_STEPS}") from error
 
 
 def make_attention_dp3_pre_post_processors(

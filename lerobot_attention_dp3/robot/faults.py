@@ -25,6 +25,8 @@ from lerobot.processor import TransitionKey
 logger = logging.getLogger(__name__)
 
 SAFETY_CHANNEL_KEY = "attention_dp3_safety_channel"
+# Ends the error a step raises past its bound when the pipeline has no safety channel to hold with.
+NO_SAFETY_STEPS = "There are no safety steps to hold the arm with (rollout_safety), so the rollout stops."
 
 
 def safety_channel(transition: dict):
@@ -91,9 +93,6 @@ class StaleInput:
         """Ticks this input has failed for, including ``tick`` (0 when it is good)."""
         return 0 if self.since is None else tick - self.since + 1
 
-    def within_bound(self, tick: int) -> bool:
-        return self.age(tick) <= self.max_ticks
-
     def fail(self, tick: int, reason: str) -> bool:
         """Record a failure at ``tick``; True while the last good value may stand in for it."""
         if self.since is None:
@@ -102,20 +101,15 @@ class StaleInput:
             logger.warning("The %s failed (%s); the last good one may stand in for %s.", self.what, reason,
                            bound)
         self.reason = reason
-        return self.tick(tick)
-
-    def tick(self, tick: int) -> bool:
-        """Count one tick of an ongoing failure; True while it is within the bound."""
-        if self.since is None:
-            return True
-        if self.within_bound(tick):
+        if self.age(tick) <= self.max_ticks:
             self.reused += 1
             return True
         return False
 
-    def hold(self, tick: int) -> str:
-        """The arm holds on ``tick`` for this input: count it, log the first tick of each failure, and
-        return the reason for the safety channel."""
+    def hold(self, tick: int, channel) -> str:
+        """The arm holds on ``tick`` for this input: count it, log the first tick of each failure, ask
+        ``channel`` (the guard's :class:`~lerobot_attention_dp3.robot.safety.SafetyChannel`, or None) to
+        hold, and return the reason."""
         self.held += 1
         reason = (
             f"the {self.what} has failed for {self.age(tick) / self.fps:.2f} s (since tick {self.since}: "
@@ -124,6 +118,8 @@ class StaleInput:
         if not self._holding:
             logger.warning("Holding the arm: %s.", reason)
             self._holding = True
+        if channel is not None:
+            channel.hold(reason)
         return reason
 
     def publish(self) -> None:

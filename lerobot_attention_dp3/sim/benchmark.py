@@ -370,9 +370,9 @@ def run(args: argparse.Namespace) -> dict:
             results[name] = evaluate_variant(checkpoint, mask, eval_file, args)
     summary = summarise(results, args.levels)
     meta = {k: v for k, v in vars(args).items() if k not in ("func", "output")}  # no machine paths
-    results_json = {"config": meta, "results": summary, "paper_claims": paper_claims(summary)}
-    (output / "results.json").write_text(json.dumps(results_json, indent=2) + "\n")
     claims = paper_claims(summary)
+    results_json = {"config": meta, "results": summary, "paper_claims": claims}
+    (output / "results.json").write_text(json.dumps(results_json, indent=2) + "\n")
     table = markdown_table(summary, args.levels) + (claims_markdown(claims) if claims else "")
     (output / "results.md").write_text(table)
     plot(summary, args.levels, output / "clutter.png")

@@ -131,6 +131,26 @@ def test_recording_is_deterministic(recorded, tmp_path):
         assert [x["bytes"] for x in first[column]] == [x["bytes"] for x in second[column]]
 
 
+def test_demonstrations_go_on_after_the_success(recorded, tmp_path):
+    """Episode 0 recorded to its success step only is the same episode cut steps_after_success frames
+    earlier: the extra frames are the lift's end and the hold, which training's drop_n_last_frames
+    would otherwise keep out of the observations."""
+    config, _ = recorded
+    assert config.steps_after_success == 10
+    cut = record_dataset(
+        dataclasses.replace(config, root=tmp_path / "cut", num_episodes=1, steps_after_success=0),
+        progress=False,
+    )
+    full, short = _table(config.root), _table(cut.root)
+    full = full[full["episode_index"] == 0]
+    assert len(full) == len(short) + 10
+    np.testing.assert_array_equal(np.stack(full["action"])[: len(short)], np.stack(short["action"]))
+    held = np.stack(full["action"])[len(short):]
+    np.testing.assert_allclose(held[:, 5], 0.0, atol=1e-3)  # the jaw stays closed on the cube
+    with pytest.raises(ValueError, match="steps_after_success"):
+        RecordConfig(root=tmp_path / "x", steps_after_success=-1)
+
+
 def test_interrupted_recording_leaves_no_dataset(tmp_path, monkeypatch):
     calls = {"n": 0}
     step = SO101ClutterPickEnv.step

@@ -77,6 +77,11 @@ class RecordConfig:
             grasp]``); see :mod:`lerobot_attention_dp3.sim.env`.
         video: store the cameras as videos with LeRobot's default encoders, as ``lerobot-record`` does
             (RGB and mask lossy, depth quantised), instead of lossless PNG/TIFF frames.
+        steps_after_success: control steps recorded after the step that succeeds, while the expert
+            finishes its lift and holds the cube (a demonstration is kept only if the cube is still
+            held at its end). Training skips the last ``drop_n_last_frames`` (7) frames of every
+            episode as observations; without these steps the end of the lift is never one, and the
+            policy stops lifting short of the success height.
     """
 
     root: Path
@@ -92,6 +97,7 @@ class RecordConfig:
     image_writer_threads: int = 2
     action_space: str = DEFAULT_ACTION_SPACE
     video: bool = False
+    steps_after_success: int = 10
 
     def __post_init__(self) -> None:
         check_action_space(self.action_space)
@@ -99,6 +105,10 @@ class RecordConfig:
             raise ValueError(f"num_episodes is {self.num_episodes}: record 1..{SEED_STRIDE // 4} episodes.")
         if not 0 <= self.seed < _MAX_SEED:
             raise ValueError(f"seed is {self.seed}: use a base seed in 0..{_MAX_SEED - 1}.")
+        if self.steps_after_success < 0:
+            raise ValueError(
+                f"steps_after_success is {self.steps_after_success}: use 0 or more control steps."
+            )
         if self.dart_sigma < 0:
             raise ValueError(f"dart_sigma is {self.dart_sigma}: use a non-negative noise level (0 = none).")
         if self.distractor_set not in DISTRACTOR_SETS:
@@ -122,15 +132,23 @@ def _partial_dir(root: Path) -> Path:
     return root.with_name(f".{root.name}.partial")
 
 
-def _run_episode(env: SO101ClutterPickEnv, dataset: LeRobotDataset, episode_seed: int, dart_sigma: float):
-    """Record one attempt into the episode buffer; returns (success, frames, first frame's depth)."""
+def _run_episode(env: SO101ClutterPickEnv, dataset: LeRobotDataset, episode_seed: int, dart_sigma: float,
+                 steps_after_success: int = 0):
+    """Record one attempt into the episode buffer; returns (success, frames, first frame's depth).
+
+    After the step that succeeds, ``steps_after_success`` more steps are recorded; the attempt counts
+    as a success only if the cube is still lifted and held after them.
+    """
     env.reset(seed=episode_seed)
     expert = env.expert()
     noise = np.random.default_rng([episode_seed, _DART_STREAM])
     depth_key = f"observation.images.{env.camera.name}_depth"
     first_depth = None
-    info = {"is_success": False}
-    for _ in range(env.max_episode_steps):
+    success = False
+    after = 0
+    while env.steps < env.max_episode_steps or (success and after < steps_after_success):
+        if success:
+            after += 1
         frame = env.render_observation()
         if first_depth is None:
             first_depth = frame[depth_key].copy()
@@ -141,10 +159,11 @@ def _run_episode(env: SO101ClutterPickEnv, dataset: LeRobotDataset, episode_seed
             executed[:3] = np.clip(clean[:3] + perturbation, -1.0, 1.0)
         label = env.expert_action(clean, commit=False)
         dataset.add_frame({**frame, "action": label, "task": TASK})
-        _, _, terminated, truncated, info = env.step(env.expert_action(executed, commit=True))
-        if terminated or truncated:
+        _, _, terminated, _, _ = env.step(env.expert_action(executed, commit=True))
+        success = success or terminated
+        if success and after >= steps_after_success:
             break
-    return info["is_success"], env.steps, first_depth
+    return success and env.is_success(), env.steps, first_depth
 
 
 def record_dataset(config: RecordConfig, progress: bool = True, command: str | None = None) -> RecordSummary:
@@ -193,7 +212,8 @@ def record_dataset(config: RecordConfig, progress: bool = True, command: str | N
                 if len(seeds) == config.num_episodes:
                     break
                 episode_seed = config.seed * SEED_STRIDE + attempt
-                success, n, depth = _run_episode(env, dataset, episode_seed, config.dart_sigma)
+                success, n, depth = _run_episode(env, dataset, episode_seed, config.dart_sigma,
+                                                      config.steps_after_success)
                 if success:
                     dataset.save_episode()
                     seeds.append(episode_seed)
@@ -331,8 +351,10 @@ Load it with `LeRobotDataset("{config.repo_id}", root=<this folder>)`.
 |---|---|---|
 {table}
 
-Frame `t` holds the observation before action `t` is applied; an episode ends on the step that succeeds
-(cube lifted more than {LIFT_SUCCESS_M} m and held within 0.05 m of the gripper frame).
+Frame `t` holds the observation before action `t` is applied. An episode succeeds when the cube is lifted
+more than {LIFT_SUCCESS_M} m and held within 0.05 m of the gripper frame; it goes on for
+{config.steps_after_success} more steps while the expert finishes the lift and holds, and is kept only if the
+cube is still held at its end.
 
 ## Camera and calibration
 
@@ -398,6 +420,10 @@ def main(argv: list[str] | None = None) -> None:
         "--video", action="store_true",
         help="store cameras as videos with LeRobot's default encoders, as lerobot-record does",
     )
+    parser.add_argument(
+        "--steps-after-success", type=int, default=RecordConfig.steps_after_success,
+        help="control steps recorded after the success while the expert lifts on and holds",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --root")
     args = parser.parse_args(argv)
     argv = sys.argv[1:] if argv is None else argv
@@ -418,6 +444,7 @@ def main(argv: list[str] | None = None) -> None:
             overwrite=args.overwrite,
             action_space=args.action_space,
             video=args.video,
+            steps_after_success=args.steps_after_success,
         )
         summary = record_dataset(
             config, command="python -m lerobot_attention_dp3.sim.record " + shlex.join(argv)

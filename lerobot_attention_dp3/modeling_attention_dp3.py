@@ -483,6 +483,15 @@ class AttentionDP3Policy(PreTrainedPolicy):
                 f"{len(unexpected)} unexpected (e.g. {unexpected[:3]}), "
                 f"{len(wrong)} with wrong shapes or dtypes (e.g. {wrong[:3]}). {hint}"
             )
+        # The config owns the workspace box; the weights keep the box they were trained in (the model
+        # normalises xyz by it), so a changed config would crop one box and normalise by another.
+        for name in ("workspace_min", "workspace_max"):
+            if not torch.allclose(weights[f"model.{name}"].float(), expected[f"model.{name}"].float()):
+                raise CheckpointMismatchError(
+                    f"config.json's {name} {expected[f'model.{name}'].tolist()} is not the box the weights "
+                    f"of {weights_file} were trained in ({weights[f'model.{name}'].tolist()}): the crop must "
+                    f"match training. Restore {name} in config.json, or retrain for the new box."
+                )
         return {k[len("model.") :]: v for k, v in weights.items()}
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):

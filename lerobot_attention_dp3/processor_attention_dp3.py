@@ -629,6 +629,40 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
                 raise SegmentationError(f"{reason}. {NO_SAFETY_STEPS}") from error
 
 
+def segmentation_step_config(config: AttentionDP3Config) -> dict[str, Any]:
+    """The segmentation step's settings, derived from the policy config (their one owner)."""
+    return {
+        "camera": config.camera,
+        "mask_source": config.mask_source if config.uses_attention else "observation",
+        "segmenter": dict(config.segmenter),
+        "prompt": config.prompt,
+        "n_obs_steps": config.n_obs_steps,
+        "n_action_steps": config.n_action_steps,
+        "fault_reuse_s": config.fault_reuse_s,
+        "fps": config.safety_fps,
+    }
+
+
+def observation_step_config(config: AttentionDP3Config) -> dict[str, Any]:
+    """The observation step's settings, derived from the policy config (their one owner): the camera
+    calibration, the workspace crop and the point count."""
+    return {
+        "camera": config.camera,
+        "calibration": config.calibration,
+        "workspace_min": list(config.workspace_min),
+        "workspace_max": list(config.workspace_max),
+        "num_points": config.num_points,
+        "max_depth_m": config.max_depth_m,
+        "dataset_depth_unit": config.dataset_depth_unit,
+        "max_fps_input_points": config.max_fps_input_points,
+        "target_points": config.target_points,
+        "use_mask": config.uses_attention,
+        "cache_frames": config.point_cloud_cache_frames,
+        "fault_reuse_s": config.fault_reuse_s,
+        "fps": config.safety_fps,
+    }
+
+
 def make_attention_dp3_pre_post_processors(
     config: AttentionDP3Config,
     dataset_stats: dict[str, dict[str, Tensor]] | None = None,
@@ -639,31 +673,8 @@ def make_attention_dp3_pre_post_processors(
     """The ``attention_dp3`` pipelines: LeRobot's default steps with the observation step before the
     normalizer."""
     steps = make_default_policy_processor_steps(config, dataset_stats)
-    segmentation_step = AttentionDP3SegmentationProcessorStep(
-        camera=config.camera,
-        mask_source=config.mask_source if config.uses_attention else "observation",
-        segmenter=dict(config.segmenter),
-        prompt=config.prompt,
-        n_obs_steps=config.n_obs_steps,
-        n_action_steps=config.n_action_steps,
-        fault_reuse_s=config.fault_reuse_s,
-        fps=config.safety_fps,
-    )
-    observation_step = AttentionDP3ObservationProcessorStep(
-        camera=config.camera,
-        calibration=config.calibration,
-        workspace_min=list(config.workspace_min),
-        workspace_max=list(config.workspace_max),
-        num_points=config.num_points,
-        max_depth_m=config.max_depth_m,
-        dataset_depth_unit=config.dataset_depth_unit,
-        max_fps_input_points=config.max_fps_input_points,
-        target_points=config.target_points,
-        use_mask=config.uses_attention,
-        cache_frames=config.point_cloud_cache_frames,
-        fault_reuse_s=config.fault_reuse_s,
-        fps=config.safety_fps,
-    )
+    segmentation_step = AttentionDP3SegmentationProcessorStep(**segmentation_step_config(config))
+    observation_step = AttentionDP3ObservationProcessorStep(**observation_step_config(config))
     # Rollout safety needs joint-position actions ("hold" sends the measured joint positions): the
     # dataset's feature names say so, not the shapes (a 6-d end-effector action has a 6-d state too).
     guard, action_safety = None, None

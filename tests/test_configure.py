@@ -1,4 +1,5 @@
-"""Reconfiguring a checkpoint: both stored copies change consistently and the policy still loads."""
+"""Reconfiguring a checkpoint: the policy config owns the settings, the saved steps follow it, and the
+policy still loads."""
 
 import json
 
@@ -6,8 +7,18 @@ import numpy as np
 import pytest
 
 from lerobot_attention_dp3 import AttentionDP3Policy
-from lerobot_attention_dp3.processor_attention_dp3 import make_attention_dp3_pre_post_processors
-from lerobot_attention_dp3.robot.configure import configure_checkpoint
+from lerobot_attention_dp3.modeling_attention_dp3 import CheckpointMismatchError
+from lerobot_attention_dp3.processor_attention_dp3 import (
+    make_attention_dp3_pre_post_processors,
+    observation_step_config,
+    segmentation_step_config,
+)
+from lerobot_attention_dp3.robot.configure import (
+    OBSERVATION_STEP,
+    SEGMENTATION_STEP,
+    configure_checkpoint,
+    load_checkpoint_config,
+)
 from lerobot_attention_dp3.tools.synthetic import make_calibration
 from tests.test_modeling import config
 
@@ -80,3 +91,34 @@ def test_rollout_segmenter_defaults_to_how_the_training_masks_were_made(tmp_path
                          prompt="red cube")
     assert "differs from the one that made the training masks" in caplog.text
     assert "differs from the training masks' prompt 'purple cube'" in caplog.text
+
+
+def test_saved_steps_are_derived_from_the_config(tmp_path):
+    """After a reconfiguration the perception steps' saved settings are exactly what the processor
+    factory derives from the rewritten config.json: one owner, no second copy to keep in step."""
+    cfg = config()
+    AttentionDP3Policy(cfg).save_pretrained(tmp_path / "ckpt")
+    make_attention_dp3_pre_post_processors(cfg)[0].save_pretrained(tmp_path / "ckpt")
+    new = make_calibration(320, 240)
+    new.save(tmp_path / "new.json")
+    out = configure_checkpoint(tmp_path / "ckpt", tmp_path / "out", calibration_file=tmp_path / "new.json",
+                               mask_source="hsv", segmenter={"color": "purple"}, prompt="purple cube")
+    owner = load_checkpoint_config(out)
+    assert owner.calibration == new.to_dict() and owner.prompt == "purple cube"
+    assert owner.input_features[owner.depth_key].shape == (1, new.depth.height, new.depth.width)
+    pipeline = json.loads((out / "policy_preprocessor.json").read_text())
+    steps = {s["registry_name"]: s["config"] for s in pipeline["steps"]}
+    assert steps[OBSERVATION_STEP] == json.loads(json.dumps(observation_step_config(owner)))
+    assert steps[SEGMENTATION_STEP] == json.loads(json.dumps(segmentation_step_config(owner)))
+
+
+def test_a_workspace_changed_after_training_is_refused_at_load(tmp_path):
+    """The weights keep the box they were trained in; a config.json edited to another box would crop one
+    box and normalise by the other, so loading names both."""
+    AttentionDP3Policy(config()).save_pretrained(tmp_path / "ckpt")
+    path = tmp_path / "ckpt" / "config.json"
+    saved = json.loads(path.read_text())
+    saved["workspace_min"] = [v - 0.1 for v in saved["workspace_min"]]
+    path.write_text(json.dumps(saved))
+    with pytest.raises(CheckpointMismatchError, match=r"workspace_min .* trained in"):
+        AttentionDP3Policy.from_pretrained(tmp_path / "ckpt")

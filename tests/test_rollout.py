@@ -104,6 +104,8 @@ def test_safety_retune_sets_the_reuse_bounds_of_the_perception_steps(checkpoint,
     copy = shutil.copytree(checkpoint, tmp_path / "retuned")
     safety_main(["--checkpoint", str(copy), "--fps", "15", "--fault-reuse-s", "0.5"])
     assert [(c["fps"], c["fault_reuse_s"]) for c in perception(copy)] == [(15.0, 0.5)] * 2
+    saved = json.loads((copy / "config.json").read_text())  # the config owns the settings
+    assert (saved["safety_fps"], saved["fault_reuse_s"]) == (15.0, 0.5)
     guard = json.loads((copy / "policy_preprocessor.json").read_text())["steps"][1]["config"]
     assert guard["max_repeated_rgb_frames"] == 10
 

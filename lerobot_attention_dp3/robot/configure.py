@@ -1,10 +1,11 @@
 """Reconfigure a trained checkpoint for the robot: another camera's calibration, or an online segmenter.
 
-A checkpoint carries its calibration and mask source twice: in ``config.json`` (the policy config) and
-in the saved preprocessor steps of ``policy_preprocessor.json`` (what ``lerobot-rollout`` runs).
-``lerobot-rollout`` rebuilds the preprocessor from the checkpoint and passes command-line overrides only
-to LeRobot's own steps, so ``--policy.calibration_file`` or ``--policy.mask_source`` on its command
-line would not reach ours; this command rewrites both copies consistently::
+The policy config (``config.json``) owns the calibration, the crop, the mask source and the rollout
+settings. ``lerobot-rollout`` rebuilds the preprocessor from ``policy_preprocessor.json``, whose steps
+are derived from the config when the checkpoint is written (:func:`write_checkpoint`, with the same
+functions as the processor factory), and passes command-line overrides only to LeRobot's own steps, so
+``--policy.calibration_file`` or ``--policy.mask_source`` on its command line would not reach ours. This
+command changes the config and derives the steps from it again::
 
     attention-dp3-configure --checkpoint outputs/x/checkpoints/last/pretrained_model \\
         --output outputs/x_robot \\
@@ -20,6 +21,7 @@ only the calibration must be right for the new camera. In Python the same overri
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import inspect
 import json
 import logging
@@ -27,10 +29,20 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from ..configuration_attention_dp3 import MASK_SOURCES
+from lerobot.configs import PolicyFeature
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.utils.constants import ACTION
+from safetensors.torch import load_file
+
+from ..configuration_attention_dp3 import MASK_SOURCES, AttentionDP3Config
 from ..perception.calibration import CameraCalibration
 from ..perception.segmentation import HSV_COLORS, SEGMENTERS
-from ..processor_attention_dp3 import AttentionDP3SegmentationProcessorStep
+from ..processor_attention_dp3 import (
+    AttentionDP3ObservationProcessorStep,
+    AttentionDP3SegmentationProcessorStep,
+    observation_step_config,
+    segmentation_step_config,
+)
 
 OBSERVATION_STEP = "attention_dp3_observation_processor"
 SEGMENTATION_STEP = "attention_dp3_segmentation_processor"
@@ -93,6 +105,92 @@ def rollout_segmenter_defaults(
     return segmenter, prompt
 
 
+def load_checkpoint_config(checkpoint: str | Path) -> AttentionDP3Config:
+    """The policy config of a ``pretrained_model`` folder (validated as at load)."""
+    checkpoint = Path(checkpoint)
+    config_path = checkpoint / "config.json"
+    for path in (config_path, checkpoint / "policy_preprocessor.json"):
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} not found: pass the checkpoint's pretrained_model folder.")
+    kind = json.loads(config_path.read_text()).get("type")
+    if kind not in ("attention_dp3", "dp3"):
+        raise ValueError(f"{checkpoint} is a '{kind}' checkpoint, not attention_dp3 or dp3.")
+    return PreTrainedConfig.from_pretrained(checkpoint)
+
+
+def write_checkpoint(
+    checkpoint: str | Path, config: AttentionDP3Config, output: str | Path | None = None, safety: bool = False
+) -> Path:
+    """Write ``config`` into a checkpoint and derive its processor steps from it again.
+
+    The segmentation and observation steps of ``policy_preprocessor.json`` are rebuilt from ``config``
+    with the processor factory's own functions; with ``safety``, so are the two rollout safety steps
+    (:func:`~lerobot_attention_dp3.robot.safety.make_safety_steps`, with the action range from the
+    checkpoint's unnormalizer statistics). Everything else in the pipelines is kept. Writes in place, or
+    into a copy at ``output`` (which must not exist). Returns the folder written.
+    """
+    checkpoint = Path(checkpoint)
+    pre_path, post_path = checkpoint / "policy_preprocessor.json", checkpoint / "policy_postprocessor.json"
+    pre = json.loads(pre_path.read_text())
+    names = [s.get("registry_name") for s in pre["steps"]]
+    for name in (OBSERVATION_STEP, SEGMENTATION_STEP):
+        if name not in names:
+            raise ValueError(
+                f"{pre_path} has no '{name}' step: it was not written by this version of the plugin."
+            )
+    derived = {
+        SEGMENTATION_STEP: AttentionDP3SegmentationProcessorStep(**segmentation_step_config(config)),
+        OBSERVATION_STEP: AttentionDP3ObservationProcessorStep(**observation_step_config(config)),
+    }  # built once: a setting that cannot work fails here, not on the robot
+    for step in pre["steps"]:
+        if step.get("registry_name") in derived:
+            step["config"] = derived[step["registry_name"]].get_config()
+    post = None
+    if safety:
+        if not post_path.is_file():
+            raise FileNotFoundError(f"{post_path} not found: pass the checkpoint's pretrained_model folder.")
+        post = json.loads(post_path.read_text())
+        _derive_safety_steps(checkpoint, config, pre, post)
+    target = checkpoint
+    if output is not None:
+        target = Path(output)
+        if target.exists():
+            raise FileExistsError(f"{target} exists; choose a new --output folder.")
+        shutil.copytree(checkpoint, target)
+    config._save_pretrained(target)
+    (target / "policy_preprocessor.json").write_text(json.dumps(pre, indent=2))
+    if post is not None:
+        (target / "policy_postprocessor.json").write_text(json.dumps(post, indent=2))
+    return target
+
+
+def _derive_safety_steps(checkpoint: Path, config: AttentionDP3Config, pre: dict, post: dict) -> None:
+    """Replace (or insert) the guard and the action safety step in the pipelines ``pre`` / ``post``."""
+    from .safety import ACTION_STEP, GUARD_STEP, make_safety_steps
+
+    unnormalizer = next(
+        (s for s in post["steps"] if s.get("registry_name") == "unnormalizer_processor"), None
+    )
+    stats = {}
+    if unnormalizer is not None and "state_file" in unnormalizer:
+        saved = load_file(checkpoint / unnormalizer["state_file"])
+        if f"{ACTION}.min" in saved and f"{ACTION}.max" in saved:
+            stats = {ACTION: {"min": saved[f"{ACTION}.min"], "max": saved[f"{ACTION}.max"]}}
+    guard, action_step = make_safety_steps(config, stats)
+    if action_step is None:
+        raise ValueError(
+            f"{checkpoint / 'policy_postprocessor.json'} has no unnormalizer with saved action statistics; "
+            "pass joint_min, joint_max and max_speed."
+        )
+    pre["steps"] = [s for s in pre["steps"] if s.get("registry_name") != GUARD_STEP]
+    rename_at = next(
+        i for i, s in enumerate(pre["steps"]) if s.get("registry_name") == "rename_observations_processor"
+    )
+    pre["steps"].insert(rename_at + 1, {"registry_name": GUARD_STEP, "config": guard.get_config()})
+    post["steps"] = [s for s in post["steps"] if s.get("registry_name") != ACTION_STEP]
+    post["steps"].append({"registry_name": ACTION_STEP, "config": action_step.get_config()})
+
+
 def configure_checkpoint(
     checkpoint: str | Path,
     output: str | Path | None = None,
@@ -103,68 +201,46 @@ def configure_checkpoint(
 ) -> Path:
     """Rewrite a checkpoint's camera calibration and/or mask source (in place, or in a copy at ``output``).
 
-    Returns the folder written. The policy config and the saved preprocessor steps are changed together.
+    Returns the folder written. The policy config changes, and the saved preprocessor steps are derived
+    from it again (:func:`write_checkpoint`).
     """
-    checkpoint = Path(checkpoint)
-    config_path, pipeline_path = checkpoint / "config.json", checkpoint / "policy_preprocessor.json"
-    for path in (config_path, pipeline_path):
-        if not path.is_file():
-            raise FileNotFoundError(f"{path} not found: pass the checkpoint's pretrained_model folder.")
-    config = json.loads(config_path.read_text())
-    if config.get("type") not in ("attention_dp3", "dp3"):
-        raise ValueError(f"{checkpoint} is a '{config.get('type')}' checkpoint, not attention_dp3 or dp3.")
-    pipeline = json.loads(pipeline_path.read_text())
-    steps = {s.get("registry_name"): s for s in pipeline["steps"]}
-    for name in (OBSERVATION_STEP, SEGMENTATION_STEP):
-        if name not in steps:
-            raise ValueError(
-                f"{pipeline_path} has no '{name}' step: it was not written by this version of the plugin."
-            )
+    config = load_checkpoint_config(checkpoint)
+    changes: dict[str, Any] = {}
     if calibration_file is not None:
         calib = CameraCalibration.load(calibration_file)
-        if calib.camera != config["camera"]:
+        if calib.camera != config.camera:
             raise ValueError(
                 f"The calibration is for camera '{calib.camera}' but the policy reads "
-                f"camera '{config['camera']}'. "
-                f"Set \"camera\": \"{config['camera']}\" in the calibration file "
+                f"camera '{config.camera}'. "
+                f"Set \"camera\": \"{config.camera}\" in the calibration file "
                 "or rename the camera in LeRobot."
             )
-        config["calibration"] = calib.to_dict()
-        config["calibration_file"] = None
-        steps[OBSERVATION_STEP]["config"]["calibration"] = calib.to_dict()
+        changes["calibration"] = calib.to_dict()
         # The policy's recorded input shapes follow the camera (validate_features checks them).
-        camera_key = f"observation.images.{config['camera']}"
+        features = dict(config.input_features)
         for key, stream in (
-            (camera_key, calib.color),
-            (f"{camera_key}_mask", calib.color),
-            (f"{camera_key}_depth", calib.depth),
+            (config.rgb_key, calib.color),
+            (config.mask_key, calib.color),
+            (config.depth_key, calib.depth),
         ):
-            feature = config.get("input_features", {}).get(key)
-            if feature is not None:
-                feature["shape"] = [feature["shape"][0], stream.height, stream.width]
+            if key in features:
+                old = features[key]
+                shape = (old.shape[0], stream.height, stream.width)
+                features[key] = PolicyFeature(type=old.type, shape=shape)
+        changes["input_features"] = features
     if mask_source is not None or segmenter is not None or prompt is not None:
-        if config["type"] == "dp3":
+        if not config.uses_attention:
             raise ValueError(
                 "A dp3 policy uses no mask: --mask-source, --segmenter and --prompt do not apply."
             )
-        seg = steps[SEGMENTATION_STEP]["config"]
         if mask_source is not None:
-            segmenter, prompt = rollout_segmenter_defaults(config.get("mask_provenance"), mask_source,
-                                                           segmenter, prompt)
+            segmenter, prompt = rollout_segmenter_defaults(
+                config.mask_provenance, mask_source, segmenter, prompt
+            )
         for key, value in (("mask_source", mask_source), ("segmenter", segmenter), ("prompt", prompt)):
             if value is not None:
-                config[key] = seg[key] = value
-        # Fail now, not on the robot, if the segmenter cannot be built.
-        AttentionDP3SegmentationProcessorStep(**seg)
-    target = checkpoint
-    if output is not None:
-        target = Path(output)
-        if target.exists():
-            raise FileExistsError(f"{target} exists; choose a new --output folder.")
-        shutil.copytree(checkpoint, target)
-    (target / "config.json").write_text(json.dumps(config, indent=4))
-    (target / "policy_preprocessor.json").write_text(json.dumps(pipeline, indent=2))
-    return target
+                changes[key] = value
+    return write_checkpoint(checkpoint, dataclasses.replace(config, **changes), output)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -71,7 +71,7 @@ import json
 import logging
 import uuid
 from collections import defaultdict, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -85,10 +85,9 @@ from lerobot.processor import (
     TransitionKey,
 )
 from lerobot.utils.constants import ACTION, OBS_STATE
-from safetensors.torch import load_file
 from torch import Tensor
 
-from .faults import SAFETY_CHANNEL_KEY, log_to_rerun, reuse_ticks
+from .faults import SAFETY_CHANNEL_KEY, log_to_rerun
 
 logger = logging.getLogger(__name__)
 
@@ -498,63 +497,46 @@ def add_safety_to_checkpoint(
     checkpoint: str | Path,
     joint_min: list[float] | None = None,
     joint_max: list[float] | None = None,
-    limit_margin: float = DEFAULT_LIMIT_MARGIN,
+    limit_margin: float | None = None,
     max_speed: list[float] | None = None,
-    fps: float = DEFAULT_FPS,
-    max_repeated_depth_frames: int = DEFAULT_MAX_REPEATED_DEPTH_FRAMES,
-    min_valid_depth_fraction: float = DEFAULT_MIN_VALID_DEPTH_FRACTION,
-    max_repeated_rgb_frames: int = DEFAULT_MAX_REPEATED_RGB_FRAMES,
+    fps: float | None = None,
+    max_repeated_depth_frames: int | None = None,
+    min_valid_depth_fraction: float | None = None,
+    max_repeated_rgb_frames: int | None = None,
     fault_reuse_s: float | None = None,
 ) -> dict[str, Any]:
     """Insert (or replace) the two safety steps in a saved ``pretrained_model`` folder, in place.
 
-    Limits not given are computed from the checkpoint's own action statistics (its unnormalizer's state
-    file). Returns the action step's config. The steps are built once to validate the values. The
-    segmentation and observation steps get the same control rate ``fps`` (and ``fault_reuse_s`` when
-    given), so their reuse bounds count the rollout's ticks.
+    Each value given becomes the policy config's ``safety_*`` (or ``fault_reuse_s``) setting; the ones not
+    given keep the checkpoint's. The safety steps, and the segmentation and observation steps (whose
+    reuse bounds count the rollout's ticks at ``fps``), are then derived from the config as training
+    derives them (:func:`lerobot_attention_dp3.robot.configure.write_checkpoint`); limits that neither
+    the arguments nor the config give come from the checkpoint's action statistics (its unnormalizer's
+    state file). Returns the action step's config.
     """
-    checkpoint = Path(checkpoint)
-    pre_path, post_path = checkpoint / "policy_preprocessor.json", checkpoint / "policy_postprocessor.json"
-    for path in (pre_path, post_path):
-        if not path.is_file():
-            raise FileNotFoundError(f"{path} not found: pass the checkpoint's pretrained_model folder.")
-    camera = json.loads((checkpoint / "config.json").read_text())["camera"]
-    pre, post = json.loads(pre_path.read_text()), json.loads(post_path.read_text())
-    unnormalizer = next(
-        (s for s in post["steps"] if s.get("registry_name") == "unnormalizer_processor"), None
-    )
-    if unnormalizer is None or "state_file" not in unnormalizer:
-        raise ValueError(
-            f"{post_path} has no unnormalizer with saved statistics; pass joint_min, joint_max and max_speed."
+    from .configure import load_checkpoint_config, write_checkpoint
+
+    config = load_checkpoint_config(checkpoint)
+    given = {
+        "safety_joint_min": joint_min,
+        "safety_joint_max": joint_max,
+        "safety_limit_margin": limit_margin,
+        "safety_max_speed": max_speed,
+        "safety_fps": fps,
+        "safety_max_repeated_depth_frames": max_repeated_depth_frames,
+        "safety_min_valid_depth_fraction": min_valid_depth_fraction,
+        "safety_max_repeated_rgb_frames": max_repeated_rgb_frames,
+        "fault_reuse_s": fault_reuse_s,
+    }
+    config = replace(config, rollout_safety=True, **{k: v for k, v in given.items() if v is not None})
+    if not config.commands_joint_positions:
+        logger.warning(
+            "%s: the action and state names do not say that the policy commands joint positions; the safety "
+            "steps assume it does (a hold sends the measured joint positions).", checkpoint,
         )
-    stats = load_file(checkpoint / unnormalizer["state_file"])
-    limits = limits_from_stats(
-        stats[f"{ACTION}.min"], stats[f"{ACTION}.max"], joint_min, joint_max, limit_margin, max_speed
-    )
-    channel = next(
-        (s["config"]["channel"] for s in pre["steps"] if s.get("registry_name") == GUARD_STEP),
-        uuid.uuid4().hex,
-    )
-    guard = AttentionDP3ObservationGuardStep(
-        camera, channel, max_repeated_depth_frames, min_valid_depth_fraction, max_repeated_rgb_frames
-    )
-    reuse_ticks(fault_reuse_s if fault_reuse_s is not None else 0.0, fps)  # validates both
-    for step in pre["steps"]:
-        if step.get("registry_name") in PERCEPTION_STEPS:
-            step["config"]["fps"] = fps
-            if fault_reuse_s is not None:
-                step["config"]["fault_reuse_s"] = fault_reuse_s
-    action_step = AttentionDP3ActionSafetyStep(**limits, fps=fps, channel=channel)
-    pre["steps"] = [s for s in pre["steps"] if s.get("registry_name") != GUARD_STEP]
-    rename_at = next(
-        i for i, s in enumerate(pre["steps"]) if s.get("registry_name") == "rename_observations_processor"
-    )
-    pre["steps"].insert(rename_at + 1, {"registry_name": GUARD_STEP, "config": guard.get_config()})
-    post["steps"] = [s for s in post["steps"] if s.get("registry_name") != ACTION_STEP]
-    post["steps"].append({"registry_name": ACTION_STEP, "config": action_step.get_config()})
-    pre_path.write_text(json.dumps(pre, indent=2))
-    post_path.write_text(json.dumps(post, indent=2))
-    return action_step.get_config()
+    write_checkpoint(checkpoint, config, safety=True)
+    post = json.loads((Path(checkpoint) / "policy_postprocessor.json").read_text())
+    return next(s["config"] for s in post["steps"] if s.get("registry_name") == ACTION_STEP)
 
 
 def _floats(text: str) -> list[float]:
@@ -569,21 +551,26 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--joint-min", type=_floats,
                         help="per-joint lower limits, e.g. [-90,-100,-90,-95,-160,0]")
     parser.add_argument("--joint-max", type=_floats, help="per-joint upper limits (degrees; gripper 0-100)")
-    parser.add_argument("--limit-margin", type=float, default=DEFAULT_LIMIT_MARGIN,
+    parser.add_argument("--limit-margin", type=float,
                         help="share of each joint's training range added on both sides when limits come "
-                             "from the data")
+                             f"from the data (default: the checkpoint's, {DEFAULT_LIMIT_MARGIN} when "
+                             "trained)")
     parser.add_argument("--max-speed", type=_floats,
                         help="fastest each joint may be commanded to move, per second (degrees; gripper "
                              "0-100); default: its whole training range in one second")
-    parser.add_argument("--fps", type=float, default=DEFAULT_FPS,
-                        help="the rollout's control rate in Hz (lerobot-rollout --fps)")
-    parser.add_argument("--max-repeated-depth-frames", type=int, default=DEFAULT_MAX_REPEATED_DEPTH_FRAMES,
-                        help="identical depth frames in a row before the arm holds (0 disables)")
-    parser.add_argument("--min-valid-depth-fraction", type=float, default=DEFAULT_MIN_VALID_DEPTH_FRACTION,
-                        help="share of valid depth pixels below which a frame counts as lost")
-    parser.add_argument("--max-repeated-rgb-frames", type=int, default=DEFAULT_MAX_REPEATED_RGB_FRAMES,
-                        help="identical colour frames in a row, while depth changes, before the arm holds "
-                             "(0 disables)")
+    parser.add_argument("--fps", type=float,
+                        help="the rollout's control rate in Hz, lerobot-rollout --fps (default: the "
+                             f"checkpoint's safety_fps, {DEFAULT_FPS:g} when trained)")
+    parser.add_argument("--max-repeated-depth-frames", type=int,
+                        help="identical depth frames in a row before the arm holds, 0 disables (default: the "
+                             f"checkpoint's, {DEFAULT_MAX_REPEATED_DEPTH_FRAMES} when trained)")
+    parser.add_argument("--min-valid-depth-fraction", type=float,
+                        help="share of valid depth pixels below which a frame counts as lost (default: the "
+                             f"checkpoint's, {DEFAULT_MIN_VALID_DEPTH_FRACTION} when trained)")
+    parser.add_argument("--max-repeated-rgb-frames", type=int,
+                        help="identical colour frames in a row, while depth changes, before the arm holds, "
+                             f"0 disables (default: the checkpoint's, {DEFAULT_MAX_REPEATED_RGB_FRAMES} when "
+                             "trained)")
     parser.add_argument("--fault-reuse-s", type=float,
                         help="seconds a last good mask or point cloud stands in for a failed one before "
                              "the arm holds (default: keep the checkpoint's)")

@@ -2,6 +2,7 @@
 policy still loads."""
 
 import json
+import logging
 
 import numpy as np
 import pytest
@@ -71,6 +72,7 @@ def test_mask_source_switch_builds_the_segmenter(tmp_path):
 
 
 def test_rollout_segmenter_defaults_to_how_the_training_masks_were_made(tmp_path, caplog):
+    caplog.set_level(logging.WARNING)  # the warnings are the subject, not other libraries' debug lines
     made = {"kind": "hsv", "hue": [280.0, 320.0], "saturation": [0.3, 1.0], "value": [0.2, 1.0],
             "morph_kernel": 3, "largest_component": True, "min_area": 0}
     cfg = config(mask_provenance={"segmenter": made, "prompt": "purple cube", "camera": "front"})

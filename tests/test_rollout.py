@@ -106,8 +106,9 @@ def test_safety_retune_sets_the_reuse_bounds_of_the_perception_steps(checkpoint,
     assert [(c["fps"], c["fault_reuse_s"]) for c in perception(copy)] == [(15.0, 0.5)] * 2
     saved = json.loads((copy / "config.json").read_text())  # the config owns the settings
     assert (saved["safety_fps"], saved["fault_reuse_s"]) == (15.0, 0.5)
+    # Settings not given keep the checkpoint's (the fake robot's checkpoint was made with 2).
     guard = json.loads((copy / "policy_preprocessor.json").read_text())["steps"][1]["config"]
-    assert guard["max_repeated_rgb_frames"] == 10
+    assert guard["max_repeated_rgb_frames"] == saved["safety_max_repeated_rgb_frames"] == 2
 
 
 def test_actions_reach_the_bus_in_motor_order_within_limits_at_chunk_cadence(

@@ -132,17 +132,17 @@ def test_recording_is_deterministic(recorded, tmp_path):
 
 
 def test_demonstrations_go_on_after_the_success(recorded, tmp_path):
-    """Episode 0 recorded to its success step only is the same episode cut steps_after_success frames
-    earlier: the extra frames are the lift's end and the hold, which training's drop_n_last_frames
-    would otherwise keep out of the observations."""
+    """Episode 0 recorded with steps_after_success=10 is the same episode as recorded to its success step
+    (the default), with 10 more frames: the lift's end and the hold, which training's
+    drop_n_last_frames would otherwise keep out of the observations."""
     config, _ = recorded
-    assert config.steps_after_success == 10
-    cut = record_dataset(
-        dataclasses.replace(config, root=tmp_path / "cut", num_episodes=1, steps_after_success=0),
+    assert config.steps_after_success == 0
+    longer = record_dataset(
+        dataclasses.replace(config, root=tmp_path / "longer", num_episodes=1, steps_after_success=10),
         progress=False,
     )
-    full, short = _table(config.root), _table(cut.root)
-    full = full[full["episode_index"] == 0]
+    short, full = _table(config.root), _table(longer.root)
+    short = short[short["episode_index"] == 0]
     assert len(full) == len(short) + 10
     np.testing.assert_array_equal(np.stack(full["action"])[: len(short)], np.stack(short["action"]))
     held = np.stack(full["action"])[len(short):]

@@ -80,8 +80,8 @@ class RecordConfig:
         steps_after_success: control steps recorded after the step that succeeds, while the expert
             finishes its lift and holds the cube (a demonstration is kept only if the cube is still
             held at its end). Training skips the last ``drop_n_last_frames`` (7) frames of every
-            episode as observations; without these steps the end of the lift is never one, and the
-            policy stops lifting short of the success height.
+            episode as observations; without these steps the end of the lift is never one. Off by
+            default: its effect on the "lifted too little" failures is not measured yet.
     """
 
     root: Path
@@ -97,7 +97,7 @@ class RecordConfig:
     image_writer_threads: int = 2
     action_space: str = DEFAULT_ACTION_SPACE
     video: bool = False
-    steps_after_success: int = 10
+    steps_after_success: int = 0
 
     def __post_init__(self) -> None:
         check_action_space(self.action_space)

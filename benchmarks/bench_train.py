@@ -9,7 +9,7 @@ loading, the preprocessor and the update separately, after one warm-up epoch, fo
 - ``video``: the same recording stored as videos, as ``lerobot-record`` writes it, with the backport.
 
     python benchmarks/bench_train.py [--preset small] [--steps 30] [--batch-size 16] [--device cuda]
-        [--paths stock backport video] [--workers 0]
+        [--paths stock backport video] [--workers 0] [--n-obs-steps 2]
 """
 
 from __future__ import annotations
@@ -44,10 +44,10 @@ def use_backport(on: bool) -> None:
 
 
 def run(cfg_cls, repo_id: str, root: Path, preset: str, steps: int, batch_size: int, workers: int,
-        device: str) -> dict:
+        device: str, n_obs_steps: int = 2) -> dict:
     cfg = cfg_cls(
         calibration_file=str(root / "calibration.json"), **BOX, unet_preset=preset, num_points=512,
-        device=device, rollout_safety=False,
+        device=device, rollout_safety=False, n_obs_steps=n_obs_steps,
     )
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
     meta = LeRobotDatasetMetadata(repo_id, root=root)
@@ -109,6 +109,8 @@ def main() -> None:
     parser.add_argument("--paths", nargs="+", default=["stock", "backport", "video"],
                         choices=["stock", "backport", "video"])
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--n-obs-steps", type=int, default=2,
+                        help="observation frames per sample (DP3: 2; the simulated benchmark trains with 1)")
     args = parser.parse_args()
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
@@ -119,13 +121,14 @@ def main() -> None:
                                         camera=RGBDCameraConfig(width=320, height=240), video=video),
                            progress=False)
         print(f"simulated dataset: {args.episodes} episodes, RGB-D 320x240; batch {args.batch_size}, preset "
-              f"{args.preset}, 512 points, {args.workers} workers, device {args.device}, "
+              f"{args.preset}, 512 points, {args.n_obs_steps} observation steps, {args.workers} workers, "
+              f"device {args.device}, "
               f"{torch.get_num_threads()} threads")
         for cfg_cls in (DP3Config, AttentionDP3Config):
             for path in args.paths:
                 use_backport(path != "stock")
                 r = run(cfg_cls, REPO_ID, roots[path == "video"], args.preset, args.steps, args.batch_size,
-                        args.workers, args.device)
+                        args.workers, args.device, args.n_obs_steps)
                 print(f"{cfg_cls.__name__[:-6]:12s} {path:8s}: {r['steps_per_s']:.2f} steps/s "
                       f"(data {r['data_ms']:.0f} ms, preprocess {r['preprocess_ms']:.0f} ms, "
                       f"update {r['update_ms']:.0f} ms; "

@@ -104,6 +104,7 @@ def train(variant: str, dataset: Path, run: Path, args: argparse.Namespace) -> P
             f"--policy.workspace_max=[{','.join(map(str, WORKSPACE_MAX))}]",
             f"--policy.unet_preset={args.unet_preset}",
             f"--policy.num_points={args.num_points}",
+            f"--policy.n_obs_steps={args.n_obs_steps}",
             f"--policy.target_points={target_points(variant)}",
             f"--policy.scheduler_warmup_steps={min(500, args.steps // 10)}",
             "--policy.rollout_safety=false",
@@ -395,17 +396,17 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--masks", nargs="+", default=["gt"], help="gt, hsv, dropout:P")
     p.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3, 4, 5])
     p.add_argument(
-        "--episodes", type=int, default=50,
+        "--episodes", type=int, default=100,
         help="scripted demonstrations (the paper: 10; with 10, DP3 does not generalise to new cube positions "
-             "here, BENCHMARKS.md)",
+             "here, and with 50 it misses one edge of the spawn area: BENCHMARKS.md)",
     )
     p.add_argument("--eval-episodes", type=int, default=50, help="evaluation episodes per level")
     p.add_argument(
-        "--steps", type=int, default=6000,
-        help="training steps per policy (dp3 on 50 demonstrations: 6/20 at 2000 steps, 9/20 at 6000 and 8000 "
-             "in BENCHMARKS.md's recipe runs)",
+        "--steps", type=int, default=12000,
+        help="training steps per policy (dp3 on 100 demonstrations with one observation frame: 15/20 at "
+             "6000 steps, 17/20 at 9000 and 12000 in BENCHMARKS.md's recipe runs)",
     )
-    p.add_argument("--save-freq", type=int, default=1500, help="checkpoint every this many steps")
+    p.add_argument("--save-freq", type=int, default=3000, help="checkpoint every this many steps")
     p.add_argument(
         "--curve-episodes", type=int, default=20,
         help="episodes at 0 distractors for every saved checkpoint (the learning curve); 0 skips it",
@@ -419,6 +420,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--unet-preset", default="small", help="small on CPU; dp3 for the paper's U-Net on a GPU")
     p.add_argument("--num-points", type=int, default=512, help="DP3 uses 512 in simulation")
+    p.add_argument(
+        "--n-obs-steps", type=int, default=1,
+        help="observation frames per policy call (DP3: 2); 1 halves the point encoder's cost and learned "
+             "faster per CPU-second here (BENCHMARKS.md)",
+    )
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--max-episode-steps", type=int, default=100, help="evaluation episode length (10 Hz)")
@@ -437,8 +443,9 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+# The README's main job, as its figures were measured (two observation frames, DP3's default).
 QUICK = {"variants": ["attention_dp3"], "episodes": 10, "steps": 300, "save_freq": 300, "batch_size": 16,
-         "levels": [0, 3], "eval_episodes": 10, "curve_episodes": 0}
+         "levels": [0, 3], "eval_episodes": 10, "curve_episodes": 0, "n_obs_steps": 2}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -402,11 +402,11 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--eval-episodes", type=int, default=50, help="evaluation episodes per level")
     p.add_argument(
-        "--steps", type=int, default=12000,
-        help="training steps per policy (dp3 on 100 demonstrations with one observation frame: 15/20 at "
-             "6000 steps, 17/20 at 9000 and 12000 in BENCHMARKS.md's recipe runs)",
+        "--steps", type=int, default=6000,
+        help="training steps per policy (on 100 demonstrations: dp3 20/50 and attention_dp3 25/50 at 0 "
+             "distractors in BENCHMARKS.md's recipe runs; dp3 with --n-obs-steps 1 --steps 12000: 34/50)",
     )
-    p.add_argument("--save-freq", type=int, default=3000, help="checkpoint every this many steps")
+    p.add_argument("--save-freq", type=int, default=1500, help="checkpoint every this many steps")
     p.add_argument(
         "--curve-episodes", type=int, default=20,
         help="episodes at 0 distractors for every saved checkpoint (the learning curve); 0 skips it",
@@ -421,9 +421,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--unet-preset", default="small", help="small on CPU; dp3 for the paper's U-Net on a GPU")
     p.add_argument("--num-points", type=int, default=512, help="DP3 uses 512 in simulation")
     p.add_argument(
-        "--n-obs-steps", type=int, default=1,
-        help="observation frames per policy call (DP3: 2); 1 halves the point encoder's cost and learned "
-             "faster per CPU-second here (BENCHMARKS.md)",
+        "--n-obs-steps", type=int, default=2,
+        help="observation frames per policy call (DP3: 2); with 1, dp3 reached 34/50 at 12000 steps but "
+             "attention_dp3 only 3/20 (BENCHMARKS.md)",
     )
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
@@ -443,9 +443,8 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-# The README's main job, as its figures were measured (two observation frames, DP3's default).
 QUICK = {"variants": ["attention_dp3"], "episodes": 10, "steps": 300, "save_freq": 300, "batch_size": 16,
-         "levels": [0, 3], "eval_episodes": 10, "curve_episodes": 0, "n_obs_steps": 2}
+         "levels": [0, 3], "eval_episodes": 10, "curve_episodes": 0}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -93,12 +93,13 @@ def test_checkpoint_has_the_safety_steps(checkpoint):
 def test_safety_retune_sets_the_reuse_bounds_of_the_perception_steps(checkpoint, tmp_path):
     import shutil
 
-    from lerobot_attention_dp3.robot.safety import PERCEPTION_STEPS
+    from lerobot_attention_dp3.robot.configure import OBSERVATION_STEP, SEGMENTATION_STEP
     from lerobot_attention_dp3.robot.safety import main as safety_main
 
     def perception(folder):
         pre = json.loads((folder / "policy_preprocessor.json").read_text())
-        return [s["config"] for s in pre["steps"] if s["registry_name"] in PERCEPTION_STEPS]
+        names = (SEGMENTATION_STEP, OBSERVATION_STEP)
+        return [s["config"] for s in pre["steps"] if s["registry_name"] in names]
 
     assert [(c["fps"], c["fault_reuse_s"]) for c in perception(checkpoint)] == [(30.0, 1.0)] * 2
     copy = shutil.copytree(checkpoint, tmp_path / "retuned")

@@ -94,7 +94,6 @@ logger = logging.getLogger(__name__)
 GUARD_STEP = "attention_dp3_observation_guard"
 ACTION_STEP = "attention_dp3_action_safety"
 # The preprocessor steps whose reuse bounds count control ticks (registry names).
-PERCEPTION_STEPS = ("attention_dp3_segmentation_processor", "attention_dp3_observation_processor")
 DEFAULT_LIMIT_MARGIN = 0.05
 # Default speed limit: this share of each joint's training range per second.
 DEFAULT_RANGE_PER_SECOND = 1.0

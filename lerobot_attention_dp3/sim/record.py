@@ -144,11 +144,8 @@ def _run_episode(env: SO101ClutterPickEnv, dataset: LeRobotDataset, episode_seed
     noise = np.random.default_rng([episode_seed, _DART_STREAM])
     depth_key = f"observation.images.{env.camera.name}_depth"
     first_depth = None
-    success = False
-    after = 0
-    while env.steps < env.max_episode_steps or (success and after < steps_after_success):
-        if success:
-            after += 1
+    succeeded_at = None  # env.steps after the step that succeeded
+    while env.steps < env.max_episode_steps or succeeded_at is not None:
         frame = env.render_observation()
         if first_depth is None:
             first_depth = frame[depth_key].copy()
@@ -160,10 +157,11 @@ def _run_episode(env: SO101ClutterPickEnv, dataset: LeRobotDataset, episode_seed
         label = env.expert_action(clean, commit=False)
         dataset.add_frame({**frame, "action": label, "task": TASK})
         _, _, terminated, _, _ = env.step(env.expert_action(executed, commit=True))
-        success = success or terminated
-        if success and after >= steps_after_success:
+        if succeeded_at is None and terminated:
+            succeeded_at = env.steps
+        if succeeded_at is not None and env.steps - succeeded_at >= steps_after_success:
             break
-    return success and env.is_success(), env.steps, first_depth
+    return succeeded_at is not None and env.is_success(), env.steps, first_depth
 
 
 def record_dataset(config: RecordConfig, progress: bool = True, command: str | None = None) -> RecordSummary:

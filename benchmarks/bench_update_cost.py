@@ -21,6 +21,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_attention_dp3 import AttentionDP3Config, AttentionDP3Policy, DP3Config, DP3Policy
 from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
+from lerobot_attention_dp3.perception.geometry import tri_field
 from lerobot_attention_dp3.sim.benchmark import WORKSPACE_MAX, WORKSPACE_MIN
 from lerobot_attention_dp3.tools.synthetic import make_calibration
 
@@ -49,10 +50,14 @@ def update_ms(policy_type: str, batch_size: int, points: int, n_obs: int, preset
     policy.train()
     optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
     g = torch.Generator().manual_seed(0)
+    # Fields as the simulated benchmark's frames have them: about 8 % of the points on the cube, with
+    # about 20 distinct saliency values per frame (median of 40 preprocessed frames).
+    on_target = torch.rand(batch_size, n_obs, points, generator=g) < 0.08
+    saliency = torch.randint(1, 21, (batch_size, n_obs, points), generator=g) / 20
     batch = {
         "observation.state": torch.rand(batch_size, n_obs, 6, generator=g) * 2 - 1,
         OBS_POINT_CLOUD: torch.rand(batch_size, n_obs, points, 3, generator=g) * 0.3,
-        OBS_ATTENTION_FIELDS: torch.rand(batch_size, n_obs, points, 3, generator=g),
+        OBS_ATTENTION_FIELDS: tri_field(on_target, on_target * saliency),
         "action": torch.rand(batch_size, cfg.horizon, 6, generator=g) * 2 - 1,
         "action_is_pad": torch.zeros(batch_size, cfg.horizon, dtype=torch.bool),
     }

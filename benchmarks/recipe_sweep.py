@@ -53,6 +53,12 @@ def parse_overrides(items: list[str]) -> dict:
     return out
 
 
+def save_policy(directory: Path, *parts) -> None:
+    """Save the policy and its processors into ``directory``, as ``lerobot-train`` lays a checkpoint out."""
+    for part in parts:
+        part.save_pretrained(directory)
+
+
 def preprocess_all(dataset: LeRobotDataset, preprocessor, batch_size: int = 32, workers: int = 2) -> dict:
     """Every sample of ``dataset`` through ``preprocessor``, concatenated: ``{key: (len(dataset), ...)}``."""
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers)
@@ -93,6 +99,10 @@ def main() -> None:
     )
     parser.add_argument("--out", type=Path, help="write the curve as JSON here (and a PNG plot beside it)")
     parser.add_argument("--save", type=Path, help="save the trained policy and its processors here")
+    parser.add_argument(
+        "--save-each-eval", action="store_true",
+        help="with --save: also save the policy evaluated at each step N, under SAVE/step_N",
+    )
     args = parser.parse_args()
     torch.manual_seed(args.seed)
     overrides = {"unet_preset": "small", "num_points": 512, "rollout_safety": False,
@@ -154,6 +164,8 @@ def main() -> None:
                 point["train_seed_successes"] = replay.successes
                 seen = f", demonstration seeds {replay.successes}/{replay.episodes}"
             curve.append(point)
+            if args.save and args.save_each_eval:
+                save_policy(args.save / f"step_{step}", policy, preprocessor, postprocessor)
             policy.train()
             median_reach = sorted(point["min_reach_m"])[len(level.episode_trace) // 2]
             print(f"step {step}: {level.successes}/{level.episodes}{seen} loss {point['loss']:.4f} "
@@ -161,8 +173,7 @@ def main() -> None:
                   f"median reach {median_reach:.3f} m", flush=True)
             t0 = time.perf_counter()
     if args.save:
-        for part in (policy, preprocessor, postprocessor):
-            part.save_pretrained(args.save)
+        save_policy(args.save, policy, preprocessor, postprocessor)
     if args.out:
         record = {"policy": args.policy, "config": overrides, "curve": curve}
         args.out.write_text(json.dumps(record, indent=2) + "\n")

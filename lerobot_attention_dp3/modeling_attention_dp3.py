@@ -56,10 +56,17 @@ class PointNetEncoder(nn.Module):
 
     ``(B, N, C) -> (B, out_dim)``; with DP3's defaults ``C=3`` (normalised xyz), hidden (64, 128, 256),
     out 64 (about 59 k parameters).
+
+    With ``pool_unique_rows`` the per-point MLP runs once per distinct input row of a sample instead of
+    once per point (see :meth:`_pool_unique_rows`); the result is the same. That pays for inputs that
+    repeat, such as the attention fields without xyz, and costs a sort for inputs that do not.
     """
 
-    def __init__(self, in_channels: int, hidden_dims: list[int], out_dim: int):
+    def __init__(
+        self, in_channels: int, hidden_dims: list[int], out_dim: int, pool_unique_rows: bool = False
+    ):
         super().__init__()
+        self.pool_unique_rows = pool_unique_rows
         layers: list[nn.Module] = []
         width = in_channels
         for hidden in hidden_dims:
@@ -69,7 +76,36 @@ class PointNetEncoder(nn.Module):
         self.head = nn.Sequential(nn.Linear(width, out_dim), nn.LayerNorm(out_dim))
 
     def forward(self, points: Tensor) -> Tensor:
+        if self.pool_unique_rows:
+            return self.head(self._pool_unique_rows(points))
         return self.head(self.mlp(points).max(dim=-2).values)
+
+    def _pool_unique_rows(self, points: Tensor) -> Tensor:
+        """``max_n mlp(points[b, n])`` for each sample ``b``, from the MLP of each distinct row only.
+
+        ``(B, N, C) -> (B, hidden_dims[-1])``. The MLP sees each point alone, so a sample's max-pool
+        depends only on the set of distinct rows in it. A scalar field takes few values on a cloud
+        (targetness and backgroundness are 0 or 1; saliency has one value per mask-pixel distance on the
+        target and 0 elsewhere), so the three field encoders' MLPs run on tens of rows per sample instead
+        of N. Written by hand: no library pools a point MLP over unique inputs. Gradients equal the dense
+        pass's except where two distinct rows tie on a channel, where ``amax`` shares the gradient
+        between them; the MLP ends in ReLU, so such ties are zeros with zero gradient in practice.
+        """
+        b, n, c = points.shape
+        # Lexicographic sort of each sample's rows (stable sorts, last column first); a row that differs
+        # from the one before it starts a new distinct row. torch.unique(dim=0) does the same 80x slower.
+        order = torch.arange(n, device=points.device).expand(b, n)
+        for column in reversed(range(c)):
+            order = order.gather(1, points[..., column].gather(1, order).argsort(dim=1, stable=True))
+        rows = points.gather(1, order[..., None].expand(b, n, c))
+        first = torch.ones(b, n, dtype=torch.bool, device=points.device)
+        first[:, 1:] = (rows[:, 1:] != rows[:, :-1]).any(dim=-1)
+        features = self.mlp(rows[first])
+        owner = first.nonzero()[:, :1].expand_as(features)
+        # The start values take no part in the result (include_self=False) but do in amax's backward,
+        # which shares the gradient with start values equal to the max: -inf never is.
+        start = features.new_full((b, features.shape[-1]), float("-inf"))
+        return start.scatter_reduce(0, owner, features, reduce="amax", include_self=False)
 
 
 class StateEncoder(nn.Module):
@@ -99,11 +135,14 @@ class TriFieldEncoder(nn.Module):
         xyz = 3 if geometric else 0
         if fusion == "late":
             self.encoders = nn.ModuleList(
-                PointNetEncoder(1 + xyz, hidden_dims, out_dim) for _ in range(num_fields)
+                PointNetEncoder(1 + xyz, hidden_dims, out_dim, pool_unique_rows=not geometric)
+                for _ in range(num_fields)
             )
             self.fuse = nn.Linear(num_fields * out_dim, out_dim)
         else:
-            self.encoders = nn.ModuleList([PointNetEncoder(num_fields + xyz, hidden_dims, out_dim)])
+            self.encoders = nn.ModuleList(
+                [PointNetEncoder(num_fields + xyz, hidden_dims, out_dim, pool_unique_rows=not geometric)]
+            )
             self.fuse = nn.Identity()
 
     def forward(self, fields: Tensor, xyz: Tensor) -> Tensor:

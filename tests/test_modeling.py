@@ -49,6 +49,37 @@ def test_pointnet_is_dp3_size():
     assert params(PointNetEncoder(3, [64, 128, 256], 64)) == 59072
 
 
+@pytest.mark.parametrize("channels", [1, 3])
+def test_pooling_over_unique_rows_equals_the_dense_pass(channels):
+    """Scalar fields repeat values; pooling the MLP over each sample's distinct rows changes nothing."""
+    g = torch.Generator().manual_seed(1)
+    on_target = (torch.rand(4, 200, 1, generator=g) < 0.2).float()
+    saliency = on_target * torch.randint(0, 6, (4, 200, 1), generator=g) / 5  # few distinct distances
+    fields = torch.cat([on_target, saliency, 1 - on_target], -1)[..., 3 - channels :]
+    fields[3] = 0.0  # a sample whose rows are all the same
+    torch.manual_seed(0)
+    encoder = PointNetEncoder(channels, [16, 32], 8)
+    results = []
+    for pool_unique_rows in (False, True):
+        encoder.pool_unique_rows = pool_unique_rows
+        encoder.zero_grad()
+        out = encoder(fields)
+        (out**2).sum().backward()
+        results.append((out.detach(), [p.grad.clone() for p in encoder.parameters()]))
+    (dense, dense_grads), (unique, unique_grads) = results
+    assert unique.shape == (4, 8)
+    torch.testing.assert_close(unique, dense, rtol=0, atol=1e-6)
+    for a, b in zip(unique_grads, dense_grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_scalar_field_encoders_pool_unique_rows_and_geometric_ones_do_not():
+    scalar = AttentionDP3Policy(config(use_ema=False)).model.field_encoder
+    geometric = AttentionDP3Policy(config(use_ema=False, field_encoder="geometric")).model.field_encoder
+    assert [e.pool_unique_rows for e in scalar.encoders] == [True, True, True]
+    assert [e.pool_unique_rows for e in geometric.encoders] == [False, False, False]
+
+
 def test_default_sizes_match_dp3_and_the_paper():
     dp3 = DP3Policy(config(DP3Config, unet_preset=None, use_ema=False))
     attn = AttentionDP3Policy(config(unet_preset=None, use_ema=False))

@@ -64,10 +64,12 @@ def test_miniature_benchmark_writes_json_table_and_plot(tmp_path):
         "--output", str(out), "--variants", "attention_dp3", "--episodes", "2", "--steps", "2",
         "--save-freq", "2", "--batch-size", "4", "--unet-preset", "tiny", "--num-points", "128",
         "--eval-episodes", "1", "--levels", "0", "3", "--max-episode-steps", "12", "--width", "160",
-        "--height", "120", "--curve-episodes", "2",
+        "--height", "120", "--curve-episodes", "2", "--steps-after-success", "3",
     ])
     saved = json.loads((out / "results.json").read_text())
     assert saved["config"]["action_space"] == "joint"  # the real arm's action space by default
+    assert saved["config"]["steps_after_success"] == 3
+    assert "it goes on for\n3 more steps" in (out / "dataset" / "README.md").read_text()
     info = json.loads((out / "dataset" / "meta" / "info.json").read_text())
     assert info["features"]["action"]["names"] == info["features"]["observation.state"]["names"]
     levels = saved["results"]["attention_dp3"]["levels"]

@@ -355,7 +355,7 @@ def run(args: argparse.Namespace) -> dict:
         record_dataset(RecordConfig(
             root=dataset, repo_id=REPO_ID, num_episodes=args.episodes, seed=args.seed,
             camera=RGBDCameraConfig(width=args.width, height=args.height), dart_sigma=args.dart_sigma,
-            action_space=args.action_space,
+            action_space=args.action_space, steps_after_success=args.steps_after_success,
         ))
     _check_dataset_action_space(dataset, args.action_space)
     results, curves = {}, {}
@@ -402,11 +402,11 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--eval-episodes", type=int, default=50, help="evaluation episodes per level")
     p.add_argument(
-        "--steps", type=int, default=6000,
-        help="training steps per policy (on 100 demonstrations: dp3 20/50 and attention_dp3 25/50 at 0 "
-             "distractors in BENCHMARKS.md's recipe runs; dp3 with --n-obs-steps 1 --steps 12000: 34/50)",
+        "--steps", type=int, default=9000,
+        help="training steps per policy (with the other defaults, dp3 34/50 and attention_dp3 31/50 at 0 "
+             "distractors in BENCHMARKS.md's recipe runs)",
     )
-    p.add_argument("--save-freq", type=int, default=1500, help="checkpoint every this many steps")
+    p.add_argument("--save-freq", type=int, default=3000, help="checkpoint every this many steps")
     p.add_argument(
         "--curve-episodes", type=int, default=20,
         help="episodes at 0 distractors for every saved checkpoint (the learning curve); 0 skips it",
@@ -417,13 +417,19 @@ def parser() -> argparse.ArgumentParser:
              "simulator's native end-effector moves",
     )
     p.add_argument("--dart-sigma", type=float, default=0.1, help="demonstrations' executed-action noise")
+    p.add_argument(
+        "--steps-after-success", type=int, default=10,
+        help="control steps each demonstration goes on recording after the step that succeeds (the end "
+             "of the lift and the hold; with 0 the policies stop lifting just short of the success height); "
+             "a dataset already in --output is reused as it was recorded",
+    )
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--unet-preset", default="small", help="small on CPU; dp3 for the paper's U-Net on a GPU")
     p.add_argument("--num-points", type=int, default=512, help="DP3 uses 512 in simulation")
     p.add_argument(
-        "--n-obs-steps", type=int, default=2,
-        help="observation frames per policy call (DP3: 2); with 1, dp3 reached 34/50 at 12000 steps but "
-             "attention_dp3 only 3/20 (BENCHMARKS.md)",
+        "--n-obs-steps", type=int, default=1,
+        help="observation frames per policy call (DP3: 2; two frames learned worse here: dp3 20/50 and "
+             "attention_dp3 25/50 at 6000 steps, BENCHMARKS.md)",
     )
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
@@ -437,14 +443,16 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu")
     p.add_argument(
         "--quick", action="store_true",
-        help="the README's main job: Attention-DP3 only, 300 training steps, 10 episodes at 0 and 3 "
-        "distractors",
+        help="the README's main job: Attention-DP3 only, 10 demonstrations, two observation frames, 300 "
+        "training steps, 10 episodes at 0 and 3 distractors",
     )
     return p
 
 
+# The main job's settings, as the README's figures for it were measured.
 QUICK = {"variants": ["attention_dp3"], "episodes": 10, "steps": 300, "save_freq": 300, "batch_size": 16,
-         "levels": [0, 3], "eval_episodes": 10, "curve_episodes": 0}
+         "levels": [0, 3], "eval_episodes": 10, "curve_episodes": 0, "n_obs_steps": 2,
+         "steps_after_success": 0}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -80,8 +80,9 @@ class RecordConfig:
         steps_after_success: control steps recorded after the step that succeeds, while the expert
             finishes its lift and holds the cube (a demonstration is kept only if the cube is still
             held at its end). Training skips the last ``drop_n_last_frames`` (7) frames of every
-            episode as observations; without these steps the end of the lift is never one. Off by
-            default: its effect on the "lifted too little" failures is not measured yet.
+            episode as observations; without these steps the end of the lift is never one, and the
+            policies learned to stop just short of the success height. 0 here; the benchmark records
+            10, with which "lifted too little" fell from 6 of 50 episodes to 0 (BENCHMARKS.md).
     """
 
     root: Path
@@ -420,7 +421,8 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument(
         "--steps-after-success", type=int, default=RecordConfig.steps_after_success,
-        help="control steps recorded after the success while the expert lifts on and holds",
+        help="control steps recorded after the success while the expert lifts on and holds (the "
+             "benchmark records 10: policies trained without them stop just short of the success height)",
     )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --root")
     args = parser.parse_args(argv)

@@ -104,6 +104,8 @@ def main() -> None:
         help="with --save: also save the policy evaluated at each step N, under SAVE/step_N",
     )
     args = parser.parse_args()
+    if args.save_each_eval and not args.save:
+        parser.error("--save-each-eval saves under --save: give --save DIR as well")
     torch.manual_seed(args.seed)
     overrides = {"unet_preset": "small", "num_points": 512, "rollout_safety": False,
                  "scheduler_warmup_steps": min(500, args.steps // 10), **parse_overrides(args.set)}

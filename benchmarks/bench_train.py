@@ -6,10 +6,13 @@ loading, the preprocessor and the update separately, after one warm-up epoch, fo
 
 - ``stock``: LeRobot 0.6.1's own delta queries (every image column of the 16 action rows decoded);
 - ``backport``: the plugin's single-column queries (``lerobot_attention_dp3.lerobot_backports``);
-- ``video``: the same recording stored as videos, as ``lerobot-record`` writes it, with the backport.
+- ``video``: the same recording stored as videos, as ``lerobot-record`` writes it, with the backport;
+- ``cache`` / ``cache-video``: the plugin's training default, the point-cloud cache
+  (``lerobot_attention_dp3.point_cloud_cache``: clouds and fields computed once per dataset, no camera
+  image decoded per step), on the image and the video recording; the one-time build is timed too.
 
     python benchmarks/bench_train.py [--preset small] [--steps 30] [--batch-size 16] [--device cuda]
-        [--paths stock backport video] [--workers 0] [--n-obs-steps 2]
+        [--paths stock backport video cache cache-video] [--workers 0] [--n-obs-steps 2]
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from lerobot.datasets.dataset_reader import DatasetReader
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from lerobot_attention_dp3 import AttentionDP3Config, DP3Config
-from lerobot_attention_dp3.lerobot_backports import apply_dataset_query_backport
+from lerobot_attention_dp3.lerobot_backports import ColumnViewDatasetReader
 from lerobot_attention_dp3.sim.benchmark import WORKSPACE_MAX, WORKSPACE_MIN
 from lerobot_attention_dp3.sim.record import RecordConfig, record_dataset
 from lerobot_attention_dp3.sim.scene import RGBDCameraConfig
@@ -35,19 +38,25 @@ BOX = {"workspace_min": WORKSPACE_MIN, "workspace_max": WORKSPACE_MAX}
 REPO_ID = "local/bench_train"
 
 
-def use_backport(on: bool) -> None:
-    """Switch LeRobot's dataset reader between the plugin's backport and LeRobot's own class."""
-    if on:
-        apply_dataset_query_backport()
-    else:
-        lerobot_dataset.DatasetReader = DatasetReader
+# The dataset reader class of each data path: LeRobot's own, the backport's, and the one the plugin
+# installs (the point-cloud cache's, over the backport's).
+_PLUGIN_READER = lerobot_dataset.DatasetReader
+READERS = {
+    "stock": DatasetReader,
+    "backport": ColumnViewDatasetReader,
+    "video": ColumnViewDatasetReader,
+    "cache": _PLUGIN_READER,
+    "cache-video": _PLUGIN_READER,
+}
+PATHS = tuple(READERS)
 
 
 def run(cfg_cls, repo_id: str, root: Path, preset: str, steps: int, batch_size: int, workers: int,
-        device: str, n_obs_steps: int = 2) -> dict:
+        device: str, n_obs_steps: int = 2, cache_dir: Path | None = None) -> dict:
     cfg = cfg_cls(
         calibration_file=str(root / "calibration.json"), **BOX, unet_preset=preset, num_points=512,
         device=device, rollout_safety=False, n_obs_steps=n_obs_steps,
+        point_cloud_cache=cache_dir is not None, point_cloud_cache_dir=str(cache_dir) if cache_dir else None,
     )
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
     meta = LeRobotDatasetMetadata(repo_id, root=root)
@@ -58,7 +67,9 @@ def run(cfg_cls, repo_id: str, root: Path, preset: str, steps: int, batch_size: 
     }
     delta["action"] = [i / meta.fps for i in cfg.action_delta_indices]
     dataset = LeRobotDataset(repo_id, root=root, delta_timestamps=delta)
+    t_build = time.perf_counter()
     policy = make_policy(cfg, ds_meta=dataset.meta)
+    build_s = time.perf_counter() - t_build  # with the cache: its one-time build
     preprocessor, _ = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
     optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
     loader = torch.utils.data.DataLoader(
@@ -96,6 +107,7 @@ def run(cfg_cls, repo_id: str, root: Path, preset: str, steps: int, batch_size: 
         "preprocess_share": sum(phases["preprocess"]) / total,
         "data_share": sum(phases["data"]) / total,
         "frames": len(dataset),
+        "policy_build_s": build_s,
     }
 
 
@@ -106,8 +118,7 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--episodes", type=int, default=4, help="simulated demonstrations to record")
     parser.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
-    parser.add_argument("--paths", nargs="+", default=["stock", "backport", "video"],
-                        choices=["stock", "backport", "video"])
+    parser.add_argument("--paths", nargs="+", default=list(PATHS), choices=PATHS)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--n-obs-steps", type=int, default=2,
                         help="observation frames per sample (DP3: 2; the simulated benchmark trains with 1)")
@@ -115,7 +126,7 @@ def main() -> None:
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
         roots = {}
-        for video in sorted({p == "video" for p in args.paths}):
+        for video in sorted({p.endswith("video") for p in args.paths}):
             roots[video] = Path(tmp) / ("video" if video else "image")
             record_dataset(RecordConfig(root=roots[video], repo_id=REPO_ID, num_episodes=args.episodes,
                                         camera=RGBDCameraConfig(width=320, height=240), video=video),
@@ -126,15 +137,18 @@ def main() -> None:
               f"{torch.get_num_threads()} threads")
         for cfg_cls in (DP3Config, AttentionDP3Config):
             for path in args.paths:
-                use_backport(path != "stock")
-                r = run(cfg_cls, REPO_ID, roots[path == "video"], args.preset, args.steps, args.batch_size,
-                        args.workers, args.device, args.n_obs_steps)
-                print(f"{cfg_cls.__name__[:-6]:12s} {path:8s}: {r['steps_per_s']:.2f} steps/s "
+                lerobot_dataset.DatasetReader = READERS[path]
+                cached = path.startswith("cache")
+                cache_dir = Path(tmp) / f"cache-{cfg_cls.__name__}-{path}" if cached else None
+                r = run(cfg_cls, REPO_ID, roots[path.endswith("video")], args.preset, args.steps,
+                        args.batch_size, args.workers, args.device, args.n_obs_steps, cache_dir)
+                built = f", cache built once in {r['policy_build_s']:.1f} s" if cache_dir else ""
+                print(f"{cfg_cls.__name__[:-6]:12s} {path:11s}: {r['steps_per_s']:.2f} steps/s "
                       f"(data {r['data_ms']:.0f} ms, preprocess {r['preprocess_ms']:.0f} ms, "
                       f"update {r['update_ms']:.0f} ms; "
                       f"data loading {r['data_share'] * 100:.0f} %, "
                       f"preprocessing {r['preprocess_share'] * 100:.0f} % "
-                      "of a step)", flush=True)
+                      f"of a step{built})", flush=True)
     print(f"(run at {time.strftime('%Y-%m-%d %H:%M')})")
 
 

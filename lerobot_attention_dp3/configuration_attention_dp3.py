@@ -56,6 +56,11 @@ class AttentionDP3Config(PreTrainedConfig):
         target_points: our extension, off by default: share of ``num_points`` reserved for FPS inside
             the lifted target mask (in clutter only ~1 % of FPS samples land on a small target).
         point_cloud_cache_frames: CPU cache of preprocessed frames (repeated epochs pay once).
+        point_cloud_cache: in ``lerobot-train``, compute every dataset frame's cloud and fields once, keep
+            them on disk and train from them without decoding camera images (see
+            :mod:`lerobot_attention_dp3.point_cloud_cache`). Training only; rollout is unchanged.
+        point_cloud_cache_dir: where those caches live (default
+            ``$HF_LEROBOT_HOME/attention_dp3_point_clouds``).
 
     Target mask (ignored by ``dp3``):
         mask_source: ``observation`` (the dataset's ``..._mask`` key, or a simulator's ground truth),
@@ -118,6 +123,8 @@ class AttentionDP3Config(PreTrainedConfig):
     max_fps_input_points: int = 16384
     target_points: float = 0.0
     point_cloud_cache_frames: int = 20000
+    point_cloud_cache: bool = True
+    point_cloud_cache_dir: str | None = None
 
     # Target mask: "observation" (in the dataset / from the simulator), "grounded_sam2", "hsv" or "none"
     mask_source: str = "observation"

@@ -139,7 +139,7 @@ def apply_dataset_query_backport() -> bool:
     if os.environ.get(DATASET_BACKPORT_ENV, "1").strip().lower() in _OFF_VALUES:
         logger.debug("%s is off: LeRobot's dataset query path is unchanged.", DATASET_BACKPORT_ENV)
         return False
-    if DatasetReader is not None and lerobot_dataset.DatasetReader is ColumnViewDatasetReader:
+    if DatasetReader is not None and issubclass(lerobot_dataset.DatasetReader, ColumnViewDatasetReader):
         return True
     reason = _why_not_applicable()
     if reason is not None:

@@ -42,6 +42,8 @@ from .configuration_attention_dp3 import (
     DP3Config,
 )
 from .inference import InferenceUnets
+from .point_cloud_cache import attach_point_cloud_cache
+from .processor_attention_dp3 import AttentionDP3ObservationProcessorStep, observation_step_config
 
 # The live (trained) weights of a checkpoint kept with an EMA, next to model.safetensors (the EMA weights).
 LIVE_WEIGHTS_FILE = "live_model.safetensors"
@@ -318,7 +320,7 @@ class AttentionDP3Policy(PreTrainedPolicy):
     config_class = AttentionDP3Config
     name = "attention_dp3"
 
-    def __init__(self, config: AttentionDP3Config, dataset_stats=None, **kwargs):
+    def __init__(self, config: AttentionDP3Config, dataset_stats=None, dataset_meta=None, **kwargs):
         super().__init__(config)
         if config.type != self.name:
             raise TypeError(
@@ -341,6 +343,12 @@ class AttentionDP3Policy(PreTrainedPolicy):
         self._inference_unets = InferenceUnets(config)
         # A training checkpoint's live weights, restored by get_optim_params (see _load_as_safetensor).
         self._pending_live_weights: Path | None = None
+        if dataset_meta is not None:
+            # lerobot-train (fresh, --resume or --policy.path) builds the policy with its dataset's
+            # metadata before the dataloader starts: the dataset then reads clouds, not images.
+            attach_point_cloud_cache(
+                config, dataset_meta, AttentionDP3ObservationProcessorStep(**observation_step_config(config))
+            )
         self.reset()
 
     @property

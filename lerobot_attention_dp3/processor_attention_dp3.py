@@ -317,6 +317,10 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         return digest.digest()
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        if self._current_transition.get(TransitionKey.ACTION) is not None and self._passes_cached_frames(
+            observation
+        ):
+            return observation
         if self.depth_key not in observation:
             raise KeyError(
                 f"The observation has no '{self.depth_key}' (keys: {sorted(observation)}). Record camera "
@@ -342,34 +346,85 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
             if training and raw_mask.dtype.is_floating_point:
                 self._check_training_mask_is_binary(raw_mask)
         lead = depth.shape[:-2]
-        flat_depth = depth.reshape(-1, *depth.shape[-2:])
-        flat_masks = None if masks is None else masks.reshape(-1, *masks.shape[-2:])
-        const = self._constants(depth.device)
         self._empty_reason = None
-        clouds, fields = [], []
-        for i in range(flat_depth.shape[0]):
-            mask_i = None if flat_masks is None else flat_masks[i]
-            key = self._cache_key(flat_depth[i], mask_i) if training else None
-            if key is not None and key in self._cache:
-                self._cache.move_to_end(key)
-                cloud, field_i = self._cache[key]
-            else:
-                cloud, field_i = self._compute(flat_depth[i], unit_m, mask_i, const, i, training)
-                if key is not None:
-                    self._cache[key] = (cloud, field_i)
-                    if len(self._cache) > self.cache_frames:
-                        self._cache.popitem(last=False)
-            clouds.append(cloud)
-            fields.append(field_i)
-        observation[OBS_POINT_CLOUD] = torch.stack(clouds).reshape(*lead, self.num_points, 3)
+        clouds, fields = self._frames(
+            depth.reshape(-1, *depth.shape[-2:]),
+            None if masks is None else masks.reshape(-1, *masks.shape[-2:]),
+            unit_m,
+            training,
+        )
+        observation[OBS_POINT_CLOUD] = clouds.reshape(*lead, self.num_points, 3)
         if self.use_mask:
-            observation[OBS_ATTENTION_FIELDS] = torch.stack(fields).reshape(*lead, self.num_points, 3)
+            observation[OBS_ATTENTION_FIELDS] = fields.reshape(*lead, self.num_points, 3)
         if not training:
             self._last = (observation[OBS_POINT_CLOUD], observation.get(OBS_ATTENTION_FIELDS))
             self._track_fault(channel)
             self.cloud_fault.publish()
             self._tick += 1
         return observation
+
+    def _frames(
+        self, depth: Tensor, masks: Tensor | None, unit_m: float, training: bool
+    ) -> tuple[Tensor, Tensor | None]:
+        """(F, H, W) depth in ``unit_m`` [+ (F, H, W) bool masks] -> (F, N, 3) clouds, (F, N, 3) fields.
+
+        Training frames go through the in-memory LRU cache (``cache_frames``)."""
+        const = self._constants(depth.device)
+        clouds, fields = [], []
+        for i in range(depth.shape[0]):
+            mask_i = None if masks is None else masks[i]
+            key = self._cache_key(depth[i], mask_i) if training else None
+            if key is not None and key in self._cache:
+                self._cache.move_to_end(key)
+                cloud, field_i = self._cache[key]
+            else:
+                cloud, field_i = self._compute(depth[i], unit_m, mask_i, const, i, training)
+                if key is not None:
+                    self._cache[key] = (cloud, field_i)
+                    if len(self._cache) > self.cache_frames:
+                        self._cache.popitem(last=False)
+            clouds.append(cloud)
+            fields.append(field_i)
+        return torch.stack(clouds), (torch.stack(fields) if masks is not None else None)
+
+    def training_frames(self, depth: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        """What this step outputs for dataset frames, computed without the in-memory cache.
+
+        ``depth``: (F, 1, H, W), float in ``dataset_depth_unit`` or uint16 raw units; ``mask`` (with
+        ``use_mask``): (F, C, H, W) as :meth:`observation` takes it. Returns the (F, N, 3) clouds (robot
+        base frame, metres) and (F, N, 3) fields (None without ``use_mask``), exactly the values a
+        training batch holding these frames gets. The training point-cloud cache fills itself with this
+        (:mod:`lerobot_attention_dp3.point_cloud_cache`). Raises like a training batch does.
+        """
+        unit_m = self._depth_unit_m(depth)
+        flat = self._check_depth(depth, unit_m)
+        masks = None
+        if self.use_mask:
+            if mask is None:
+                raise ValueError(f"use_mask is on but no '{self.mask_key}' frames were given.")
+            masks = self._check_mask(torch.as_tensor(mask, device=flat.device))
+        cache_frames, self.cache_frames = self.cache_frames, 0
+        try:
+            return self._frames(flat, masks, unit_m, training=True)
+        finally:
+            self.cache_frames = cache_frames
+
+    def _passes_cached_frames(self, observation: dict[str, Any]) -> bool:
+        """Whether a training batch already carries this step's outputs, read from the point-cloud cache
+        (:mod:`lerobot_attention_dp3.point_cloud_cache`) in place of the camera images; checks their
+        shapes when it does."""
+        if self.depth_key in observation or OBS_POINT_CLOUD not in observation:
+            return False
+        for key in (OBS_POINT_CLOUD, *([OBS_ATTENTION_FIELDS] if self.use_mask else [])):
+            value = observation.get(key)
+            if value is None or tuple(value.shape[-2:]) != (self.num_points, 3):
+                raise ValueError(
+                    f"The batch carries '{OBS_POINT_CLOUD}' from the point-cloud cache but '{key}' has shape "
+                    f"{None if value is None else tuple(value.shape)}; expected (..., {self.num_points}, 3). "
+                    "Delete the cache folder (--policy.point_cloud_cache_dir) or train with "
+                    "--policy.point_cloud_cache=false."
+                )
+        return True
 
     def _take_safety_channel(self):
         """The guard's safety channel of this tick, removed from the transition so the batch never

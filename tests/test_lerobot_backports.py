@@ -64,7 +64,8 @@ def decodes(monkeypatch) -> list[int]:
 def test_active_on_lerobot_0_6_1():
     if metadata.version("lerobot") != "0.6.1":
         pytest.skip(f"LeRobot {metadata.version('lerobot')} installed; the backport targets 0.6.1")
-    assert lerobot_dataset.DatasetReader is ColumnViewDatasetReader
+    # The package installs the point-cloud cache's reader over the backport's.
+    assert issubclass(lerobot_dataset.DatasetReader, ColumnViewDatasetReader)
     assert apply_dataset_query_backport() is True  # applying again changes nothing
 
 
@@ -173,6 +174,8 @@ def test_a_spawned_worker_uses_the_backport(synthetic_dataset, monkeypatch, tmp_
         timeout=300,
     )
     assert proc.returncode == 0, proc.stderr.decode()[-3000:]
-    assert proc.stdout.decode().split() == ["ColumnViewDatasetReader", "ColumnViewDatasetReader"]
+    # The unpickled reader is the backport's; importing it imports the package, which installs the
+    # point-cloud cache's reader (a subclass of the backport's) for datasets made later.
+    assert proc.stdout.decode().split() == ["ColumnViewDatasetReader", "PointCloudCacheDatasetReader"]
     sample = torch.load(out_file)
     assert all(torch.equal(sample[k], v) for k, v in expected.items() if isinstance(v, torch.Tensor))

@@ -166,6 +166,7 @@ def train_args(
         f"--dataset.root={dataset}",
         "--policy.push_to_hub=false",
         "--policy.device=cpu",
+        f"--policy.point_cloud_cache_dir={output_dir.parent / 'point_cloud_cache'}",
         f"--output_dir={output_dir}",
         f"--steps={steps}",
         f"--batch_size={batch_size}",
@@ -456,6 +457,15 @@ def test_train_config_records_the_plugin_policy(trained):
         # Read by lerobot-train's EpisodeAwareSampler: horizon - n_action_steps - n_obs_steps + 1.
         assert train_config["policy"]["drop_n_last_frames"] == 7
         assert train_config["policy"]["do_mask_loss_for_padding"] is False
+
+
+def test_training_reads_the_point_cloud_cache(trained, followups):
+    """Each policy type builds its cache once; --resume and --policy.path reload the first run's."""
+    for run in trained.values():
+        assert "Point-cloud cache: computing 36 frames once" in run.log
+        assert "are not decoded in training" in run.log
+    for run in followups.values():
+        assert "computing" not in run.log and "Point-cloud cache: 36 frames from" in run.log
 
 
 # ----------------------------------------------------------------------------------------------------

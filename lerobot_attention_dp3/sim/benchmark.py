@@ -112,6 +112,8 @@ def train(variant: str, dataset: Path, run: Path, args: argparse.Namespace) -> P
             f"--policy.device={args.device}",
             f"--dataset.repo_id={REPO_ID}",
             f"--dataset.root={dataset}",
+            # Clouds computed once for the dataset, shared by the variants with the same preprocessing.
+            f"--policy.point_cloud_cache_dir={dataset.parent / 'point_cloud_cache'}",
             f"--output_dir={run}",
             f"--batch_size={args.batch_size}",
             f"--seed={args.seed}",

@@ -286,10 +286,13 @@ def _build(meta: Any, step: AttentionDP3ObservationProcessorStep, directory: Pat
         if step.use_mask
         else None
     )
-    loader = torch.utils.data.DataLoader(dataset, batch_size=32, shuffle=False, num_workers=0)
     start = time.perf_counter()
     logger.info("Point-cloud cache: computing %d frames once into %s", num_frames, directory)
-    for batch in tqdm(loader, desc="point-cloud cache", unit="batch", leave=False):
+    # Batches collated by hand, not by a DataLoader: its iterator draws a seed from torch's global
+    # generator, and training would then draw other noise after a build than after a reload.
+    for first in tqdm(range(0, num_frames, 32), desc="point-cloud cache", unit="batch", leave=False):
+        frames = range(first, min(first + 32, num_frames))
+        batch = torch.utils.data.default_collate([dataset[i] for i in frames])
         index = batch["index"].numpy()
         cloud, field_values = step.training_frames(
             batch[step.depth_key], batch.get(step.mask_key) if step.use_mask else None

@@ -174,6 +174,16 @@ def test_off_switch_and_segmenter_masks_decode_as_before(synthetic_dataset, tmp_
     assert not any(tmp_path.iterdir())
 
 
+def test_building_draws_no_random_numbers(synthetic_dataset, tmp_path):
+    """Training after a build draws the same noise as after a reload."""
+    meta = LeRobotDataset(REPO_ID, root=synthetic_dataset).meta
+    cfg = config(synthetic_dataset, tmp_path)
+    state = torch.get_rng_state()
+    cache = point_cloud_cache.attach_point_cloud_cache(cfg, meta, step_for(synthetic_dataset))
+    assert cache is not None and cache.num_frames == 36
+    assert torch.equal(torch.get_rng_state(), state)
+
+
 def test_a_policy_built_without_a_dataset_attaches_nothing(synthetic_dataset, tmp_path):
     cfg = config(synthetic_dataset, tmp_path)
     assert point_cloud_cache.attach_point_cloud_cache(cfg, None, step_for(synthetic_dataset)) is None

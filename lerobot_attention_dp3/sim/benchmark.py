@@ -437,9 +437,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--max-episode-steps", type=int, default=100, help="evaluation episode length (10 Hz)")
     p.add_argument(
-        "--num-workers", type=int, default=2,
-        help="data-loading processes per training run (with the dataset backport a worker decodes only the "
-             "frames the policy reads; on 2 cores, 2 workers)",
+        "--num-workers", type=int, default=0,
+        help="data-loading processes per training run (training reads the point-cloud cache and decodes "
+             "no image, so on 2 cores none: 3.85 steps/s against 3.6 with 2, BENCHMARKS.md)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")

@@ -95,6 +95,8 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
     On CPU, the outputs of training batches are cached per distinct (depth, mask) frame
     (``cache_frames`` entries, LRU), so repeated epochs over a dataset pay for the geometry once.
     Rollout frames are never cached: a live camera never repeats a frame, and the cache would only grow.
+    A training batch that already carries the outputs and no depth image (``lerobot-train`` reading the
+    point-cloud cache of :mod:`lerobot_attention_dp3.point_cloud_cache`) passes through unchanged.
     """
 
     camera: str = "front"

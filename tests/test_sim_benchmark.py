@@ -93,6 +93,17 @@ def test_miniature_benchmark_writes_json_table_and_plot(tmp_path):
           "--eval-episodes", "1", "--levels", "0", "3", "--max-episode-steps", "12", "--width", "160",
           "--height", "120", "--curve-episodes", "2"])
     assert eval_file.stat().st_mtime == before  # a complete stage is not run again
+    first = json.loads(eval_file.read_text())
+    main(["--output", str(out), "--variants", "attention_dp3", "--episodes", "2", "--steps", "2",
+          "--save-freq", "2", "--batch-size", "4", "--unet-preset", "tiny", "--num-points", "128",
+          "--eval-episodes", "1", "--levels", "0", "3", "5", "--max-episode-steps", "12", "--width", "160",
+          "--height", "120", "--curve-episodes", "2"])
+    grown = json.loads(eval_file.read_text())  # only level 5 was evaluated; levels 0 and 3 kept as they were
+    assert [row["level"] for row in grown["levels"]] == [0, 3, 5]
+    assert grown["levels"][:2] == first["levels"] and grown["steps"] > first["steps"]
+    assert sorted(json.loads((out / "results.json").read_text())["results"]["attention_dp3"]["levels"]) == [
+        "0", "3", "5"
+    ]
     with pytest.raises(SystemExit, match="joint actions but --action-space is ee_delta"):
         main(["--output", str(out), "--variants", "attention_dp3", "--action-space", "ee_delta",
               "--steps", "2"])

@@ -142,25 +142,39 @@ def evaluate_variant(
     episodes: int | None = None,
 ) -> dict:
     """Evaluate one checkpoint under one mask condition (cached in ``out``); ``levels`` and ``episodes``
-    default to ``--levels`` and ``--eval-episodes``."""
-    if out.is_file():
-        return json.loads(out.read_text())
-    from lerobot_attention_dp3.sim.evaluate import evaluate, load_lerobot_policy
-    from lerobot_attention_dp3.sim.scene import RGBDCameraConfig
+    default to ``--levels`` and ``--eval-episodes``.
 
-    result = evaluate(
-        load_lerobot_policy(checkpoint, args.device),
-        levels=args.levels if levels is None else levels,
-        episodes_per_level=args.eval_episodes if episodes is None else episodes,
-        camera=RGBDCameraConfig(width=args.width, height=args.height),
-        max_episode_steps=args.max_episode_steps,
-        device=args.device,
-        action_space=args.action_space,
-        **mask_condition(mask),
-    ).to_dict()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    return result
+    Levels already in ``out`` with as many episodes are kept (each level's episodes are fixed by its
+    seeds), so asking for more levels later evaluates only the new ones; the counters (renders, steps,
+    seconds) add up over the evaluations that made the file."""
+    levels = args.levels if levels is None else levels
+    episodes = args.eval_episodes if episodes is None else episodes
+    cached = json.loads(out.read_text()) if out.is_file() else {"levels": []}
+    have = {row["level"]: row for row in cached["levels"] if row["episodes"] == episodes}
+    missing = [level for level in levels if level not in have]
+    if missing:
+        from lerobot_attention_dp3.sim.evaluate import evaluate, load_lerobot_policy
+        from lerobot_attention_dp3.sim.scene import RGBDCameraConfig
+
+        new = evaluate(
+            load_lerobot_policy(checkpoint, args.device),
+            levels=missing,
+            episodes_per_level=episodes,
+            camera=RGBDCameraConfig(width=args.width, height=args.height),
+            max_episode_steps=args.max_episode_steps,
+            device=args.device,
+            action_space=args.action_space,
+            **mask_condition(mask),
+        ).to_dict()
+        have.update({row["level"]: row for row in new["levels"]})
+        kept = [row for row in cached["levels"] if row["level"] not in have]  # other episode counts
+        cached = {
+            **{k: cached.get(k, 0) + v for k, v in new.items() if k != "levels"},
+            "levels": sorted([*have.values(), *kept], key=lambda row: (row["level"], row["episodes"])),
+        }
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(cached, indent=2) + "\n")
+    return {**cached, "levels": [have[level] for level in levels]}
 
 
 def learning_curve(variant: str, run: Path, out_dir: Path, args: argparse.Namespace) -> list[dict]:
@@ -439,7 +453,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--num-workers", type=int, default=0,
         help="data-loading processes per training run (training reads the point-cloud cache and decodes "
-             "no image, so on 2 cores none: 3.85 steps/s against 3.6 with 2, BENCHMARKS.md)",
+             "no image, so on 2 cores none: 300 steps in 78 s, against 91 s with 2; BENCHMARKS.md)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")

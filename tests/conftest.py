@@ -1,4 +1,4 @@
-"""Shared fixtures: one small synthetic RGB-D dataset per test session."""
+"""Shared fixtures: one small synthetic RGB-D dataset per test session, and a count of decoded images."""
 
 from __future__ import annotations
 
@@ -18,3 +18,19 @@ def synthetic_dataset(tmp_path_factory) -> Path:
 
     root = tmp_path_factory.mktemp("datasets") / "synthetic_rgbd"
     return make_dataset(root, num_episodes=3, episode_length=12)
+
+
+@pytest.fixture
+def decodes(monkeypatch) -> list[int]:
+    """``[n]``: how many images LeRobot's transform has converted to tensors since the fixture started."""
+    from lerobot.datasets import io_utils
+
+    count = [0]
+    convert = io_utils.pil_to_chw_tensor
+
+    def counted(image):
+        count[0] += 1
+        return convert(image)
+
+    monkeypatch.setattr(io_utils, "pil_to_chw_tensor", counted)
+    return count

@@ -11,7 +11,7 @@ from importlib import metadata
 
 import pytest
 import torch
-from lerobot.datasets import LeRobotDataset, io_utils, lerobot_dataset
+from lerobot.datasets import LeRobotDataset, lerobot_dataset
 from lerobot.datasets.dataset_reader import DatasetReader
 
 import lerobot_attention_dp3  # noqa: F401  (applies the backport, as for every user of the plugin)
@@ -45,20 +45,6 @@ def make(root, reader_cls, monkeypatch, **kwargs) -> LeRobotDataset:
     dataset = LeRobotDataset(REPO_ID, root=root, delta_timestamps=policy_delta_timestamps(meta), **kwargs)
     assert type(dataset.reader) is reader_cls
     return dataset
-
-
-@pytest.fixture
-def decodes(monkeypatch) -> list[int]:
-    """``[n]``: how many images LeRobot's transform has converted to tensors since the fixture started."""
-    count = [0]
-    convert = io_utils.pil_to_chw_tensor
-
-    def counted(image):
-        count[0] += 1
-        return convert(image)
-
-    monkeypatch.setattr(io_utils, "pil_to_chw_tensor", counted)
-    return count
 
 
 def test_active_on_lerobot_0_6_1():

@@ -13,7 +13,7 @@ import sys
 
 import pytest
 import torch
-from lerobot.datasets import LeRobotDataset, io_utils, lerobot_dataset
+from lerobot.datasets import LeRobotDataset, lerobot_dataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from lerobot_attention_dp3 import AttentionDP3Config, DP3Config, point_cloud_cache
@@ -57,20 +57,6 @@ def training_setup(root, cfg, episodes=None):
 
 def batch(dataset, indices=INDICES):
     return torch.utils.data.default_collate([dataset[i] for i in indices])
-
-
-@pytest.fixture
-def decodes(monkeypatch) -> list[int]:
-    """``[n]``: images LeRobot's transform has converted to tensors since the fixture started."""
-    count = [0]
-    convert = io_utils.pil_to_chw_tensor
-
-    def counted(image):
-        count[0] += 1
-        return convert(image)
-
-    monkeypatch.setattr(io_utils, "pil_to_chw_tensor", counted)
-    return count
 
 
 def test_the_plugin_reader_is_installed_over_the_backport():

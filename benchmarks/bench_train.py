@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata, lerobot_dataset
 from lerobot.datasets.dataset_reader import DatasetReader
+from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from lerobot_attention_dp3 import AttentionDP3Config, DP3Config
@@ -59,13 +60,7 @@ def run(cfg_cls, repo_id: str, root: Path, preset: str, steps: int, batch_size: 
         point_cloud_cache=cache_dir is not None, point_cloud_cache_dir=str(cache_dir) if cache_dir else None,
     )
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
-    meta = LeRobotDatasetMetadata(repo_id, root=root)
-    delta = {
-        k: [i / meta.fps for i in cfg.observation_delta_indices]
-        for k in meta.features
-        if k.startswith("observation.")
-    }
-    delta["action"] = [i / meta.fps for i in cfg.action_delta_indices]
+    delta = resolve_delta_timestamps(cfg, LeRobotDatasetMetadata(repo_id, root=root))  # as lerobot-train
     dataset = LeRobotDataset(repo_id, root=root, delta_timestamps=delta)
     t_build = time.perf_counter()
     policy = make_policy(cfg, ds_meta=dataset.meta)

@@ -17,8 +17,9 @@ dataloader starts:
 2. hands the cache to the training dataset through that metadata object, which the dataset's reader
    holds too;
 3. :class:`PointCloudCacheDatasetReader` then answers every sample without decoding a camera key: it
-   reads the non-image columns through one column view, and the clouds and fields of the observation
-   frames (LeRobot's own clamped delta indices) from the cache's memory-mapped arrays;
+   reads the row's non-image columns through one column view and each delta key (state, action)
+   through a single-column view, and the clouds and fields of the observation frames (LeRobot's own
+   clamped delta indices) from the cache's memory-mapped arrays;
 4. the observation step passes those through unchanged (only in training, only when the batch has no
    depth image).
 

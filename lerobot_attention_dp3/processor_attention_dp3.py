@@ -319,9 +319,9 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         return digest.digest()
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
-        if self._current_transition.get(TransitionKey.ACTION) is not None and self._passes_cached_frames(
-            observation
-        ):
+        # Training and offline-evaluation batches carry the action; rollout observations do not.
+        training = self._current_transition.get(TransitionKey.ACTION) is not None
+        if training and self._passes_cached_frames(observation):
             return observation
         if self.depth_key not in observation:
             raise KeyError(
@@ -332,8 +332,6 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         raw_depth = torch.as_tensor(observation[self.depth_key])
         unit_m = self._depth_unit_m(raw_depth)
         depth = self._check_depth(raw_depth, unit_m)
-        # Training and offline-evaluation batches carry the action; rollout observations do not.
-        training = self._current_transition.get(TransitionKey.ACTION) is not None
         if not training and self._tick == 0 and not depth.dtype.is_floating_point:
             self._check_rollout_depth_unit(depth, unit_m)
         masks = None
@@ -366,16 +364,16 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         return observation
 
     def _frames(
-        self, depth: Tensor, masks: Tensor | None, unit_m: float, training: bool
+        self, depth: Tensor, masks: Tensor | None, unit_m: float, training: bool, use_lru: bool = True
     ) -> tuple[Tensor, Tensor | None]:
         """(F, H, W) depth in ``unit_m`` [+ (F, H, W) bool masks] -> (F, N, 3) clouds, (F, N, 3) fields.
 
-        Training frames go through the in-memory LRU cache (``cache_frames``)."""
+        Training frames go through the in-memory LRU cache (``cache_frames``) unless ``use_lru`` is off."""
         const = self._constants(depth.device)
         clouds, fields = [], []
         for i in range(depth.shape[0]):
             mask_i = None if masks is None else masks[i]
-            key = self._cache_key(depth[i], mask_i) if training else None
+            key = self._cache_key(depth[i], mask_i) if training and use_lru else None
             if key is not None and key in self._cache:
                 self._cache.move_to_end(key)
                 cloud, field_i = self._cache[key]
@@ -405,11 +403,7 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
             if mask is None:
                 raise ValueError(f"use_mask is on but no '{self.mask_key}' frames were given.")
             masks = self._check_mask(torch.as_tensor(mask, device=flat.device))
-        cache_frames, self.cache_frames = self.cache_frames, 0
-        try:
-            return self._frames(flat, masks, unit_m, training=True)
-        finally:
-            self.cache_frames = cache_frames
+        return self._frames(flat, masks, unit_m, training=True, use_lru=False)
 
     def _passes_cached_frames(self, observation: dict[str, Any]) -> bool:
         """Whether a training batch already carries this step's outputs, read from the point-cloud cache

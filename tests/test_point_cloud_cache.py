@@ -14,6 +14,7 @@ import sys
 import pytest
 import torch
 from lerobot.datasets import LeRobotDataset, lerobot_dataset
+from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from lerobot_attention_dp3 import AttentionDP3Config, DP3Config, point_cloud_cache
@@ -45,10 +46,7 @@ def config(root, cache_dir, cls=AttentionDP3Config, **overrides):
 def training_setup(root, cfg, episodes=None):
     """What lerobot-train builds: the dataset with the policy's delta timestamps, the policy (given the
     dataset's metadata) and the preprocessor."""
-    meta = LeRobotDataset(REPO_ID, root=root).meta
-    delta = {k: [i / meta.fps for i in cfg.observation_delta_indices] for k in meta.features
-             if k.startswith("observation.")}
-    delta["action"] = [i / meta.fps for i in cfg.action_delta_indices]
+    delta = resolve_delta_timestamps(cfg, LeRobotDataset(REPO_ID, root=root).meta)
     dataset = LeRobotDataset(REPO_ID, root=root, delta_timestamps=delta, episodes=episodes)
     policy = make_policy(cfg, ds_meta=dataset.meta)
     preprocessor, _ = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)

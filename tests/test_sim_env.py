@@ -187,6 +187,34 @@ def test_train_and_eval_distractor_kinds_differ():
     assert cubes and all(k.rgba != (0.6, 0.3, 0.6, 1.0) for k in cubes)
 
 
+def test_ground_truth_mask_matches_mujocos_segmentation_while_the_arm_covers_the_cube():
+    """The mask's cheap pass (the cube's geom group only, occlusion from the full pass's depth) gives
+    exactly the pixels that MuJoCo's own segmentation renderer of the whole scene labels as the cube,
+    also when the descending gripper hides part of it."""
+    import mujoco
+
+    env = SO101ClutterPickEnv(camera=SMALL, distractor_set="eval", max_distractors=3)
+    reference = None
+    try:
+        env.reset(seed=5, options={"num_distractors": 3})
+        reference = mujoco.Renderer(env._model, SMALL.height, SMALL.width)
+        reference.enable_segmentation_rendering()
+        expert, counts = env.expert(), []
+        for _ in range(40):
+            mask = env.render_observation()[f"{KEY}_mask"][..., 0] == 255
+            reference.update_scene(env._data, camera=env._rgbd_camera_id)
+            seg = reference.render()
+            expected = (seg[..., 0] == env._target_geom_id) & (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)
+            assert np.array_equal(mask, expected), f"step {env.steps}: {int((mask != expected).sum())} pixels"
+            counts.append(int(mask.sum()))
+            env.step(env.expert_action(expert.act(*env.expert_inputs())))
+    finally:
+        if reference is not None:
+            reference.close()
+        env.close()
+    assert counts[0] >= 40 and min(counts) < 0.8 * counts[0], counts  # the jaw hid part of the cube
+
+
 def test_mask_dropout_empties_whole_masks_reproducibly():
     env = SO101ClutterPickEnv(camera=SMALL, mask_dropout_p=0.5)
     try:

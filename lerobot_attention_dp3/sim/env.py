@@ -435,19 +435,19 @@ class SO101ClutterPickEnv(SO101GymEnv):
     def render_observation(self) -> dict[str, np.ndarray]:
         """Render the camera and return one LeRobot frame (see the module docstring for keys and units).
 
-        Costs one colour+depth pass plus, for the ground-truth mask, one segmentation pass (about 0.1 s
-        at 320x240 on two CPU cores); call it only for the steps whose observation is used.
+        Costs one colour+depth pass plus, for the ground-truth mask, a segmentation pass of the cube's
+        geom group (86 ms in all at 320x240 on two CPU cores, where a segmentation pass of the whole
+        scene made it 130 ms); call it only for the steps whose observation is used.
         """
         if self.layout is None:
             raise RuntimeError("render_observation() called before reset(): call env.reset(seed=...) first.")
         if self._renderer is None:
             self._renderer = RGBDRenderer(self.camera.width, self.camera.height)
-        rgb, depth_m, geom_ids = self._renderer.render(
-            self._model, self._data, self._rgbd_camera_id, segmentation=self.mask_fn is None
+        rgb, depth_m, mask = self._renderer.render(
+            self._model, self._data, self._rgbd_camera_id,
+            mask_geom=self._target_geom_id if self.mask_fn is None else None,
         )
-        if self.mask_fn is None:
-            mask = geom_ids == self._target_geom_id
-        else:
+        if self.mask_fn is not None:
             mask = np.asarray(self.mask_fn(rgb))
             if mask.shape != rgb.shape[:2]:
                 raise ValueError(

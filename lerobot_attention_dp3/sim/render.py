@@ -1,8 +1,13 @@
 """Fast offscreen RGB-D and segmentation rendering of one fixed MuJoCo camera.
 
-Colour and depth come from a single render pass (``mjr_readPixels`` reads both buffers), segmentation
-from a second, unlit pass; multisampling, shadows, reflections and the skybox are off. With
+Colour and depth come from a single render pass (``mjr_readPixels`` reads both buffers), a geom's mask
+from a second, unlit segmentation pass; multisampling, shadows, reflections and the skybox are off. With
 ``MUJOCO_GL=egl`` this runs headless (on a CPU-only machine Mesa's llvmpipe does the work).
+
+The mask pass draws only the geoms of the masked geom's group (in the SO-101 scene: the table, the cube
+and the distractors, a few dozen triangles, not the arm's 320,000 mesh faces, which make most of a
+pass's cost on llvmpipe), then keeps the pixels where that geom is also the nearest surface of the
+full pass: its depth there equals the full scene's, and anything in front of it (the arm) is nearer.
 """
 
 from __future__ import annotations
@@ -44,6 +49,8 @@ class RGBDRenderer:
         self._rgb = np.empty((height, width, 3), np.uint8)
         self._depth = np.empty((height, width), np.float32)
         self._seg = np.empty((height, width, 3), np.uint8)
+        self._group_depth = np.empty((height, width), np.float32)
+        self._group_option = mujoco.MjvOption()
 
     def _bind(self, model: mujoco.MjModel) -> None:
         if model is self._model:
@@ -66,7 +73,7 @@ class RGBDRenderer:
         self._model = model
 
     def render(
-        self, model: mujoco.MjModel, data: mujoco.MjData, camera_id: int, segmentation: bool
+        self, model: mujoco.MjModel, data: mujoco.MjData, camera_id: int, mask_geom: int | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Render the current state of ``data`` from camera ``camera_id``.
 
@@ -74,8 +81,8 @@ class RGBDRenderer:
             rgb: (H, W, 3) uint8, row 0 at the top of the image.
             depth_m: (H, W) float32 z-depth along the optical axis in metres; 0 where no surface was hit
                 (the far clip plane).
-            geom_ids: (H, W) int32 id of the model geom seen at each pixel, -1 for none; ``None`` unless
-                ``segmentation``.
+            mask: (H, W) bool, the pixels where geom ``mask_geom`` is the nearest surface; ``None``
+                unless ``mask_geom`` is given.
         """
         self._bind(model)
         self._gl.make_current()
@@ -87,24 +94,39 @@ class RGBDRenderer:
         mujoco.mjr_readPixels(self._rgb, self._depth, self._rect, self._context)
         rgb = np.flipud(self._rgb).copy()
         depth_m = self._linear_depth(model, np.flipud(self._depth))
-        if not segmentation:
+        if mask_geom is None:
             return rgb, depth_m, None
+        return rgb, depth_m, self._visible_mask(model, data, mask_geom)
+
+    def _visible_mask(self, model: mujoco.MjModel, data: mujoco.MjData, geom: int) -> np.ndarray:
+        """(H, W) bool: where ``geom`` is drawn in a segmentation pass of its own group only and the full
+        pass just read (``self._depth``, MuJoCo's reversed-Z buffer: larger is nearer) saw nothing nearer."""
+        self._group_option.geomgroup[:] = 0
+        self._group_option.geomgroup[model.geom_group[geom]] = 1
+        mujoco.mjv_updateScene(
+            model, data, self._group_option, self._perturb, self._camera, mujoco.mjtCatBit.mjCAT_ALL,
+            self._scene,
+        )
         for flag in _SEG_FLAGS:
             self._scene.flags[flag] = 1
         try:
             mujoco.mjr_render(self._rect, self._scene, self._context)
-            mujoco.mjr_readPixels(self._seg, None, self._rect, self._context)
+            mujoco.mjr_readPixels(self._seg, self._group_depth, self._rect, self._context)
         finally:
             for flag in _SEG_FLAGS:
                 self._scene.flags[flag] = 0
-        seg = np.flipud(self._seg).astype(np.int32)
+        seg = self._seg.astype(np.int32)
         segid = seg[..., 0] + (seg[..., 1] << 8) + (seg[..., 2] << 16)  # scene geom index + 1, 0 = nothing
-        lookup = np.full(self._scene.ngeom + 1, -1, np.int32)
+        target = np.zeros(self._scene.ngeom + 1, bool)
         for i in range(self._scene.ngeom):
-            geom = self._scene.geoms[i]
-            if geom.objtype == mujoco.mjtObj.mjOBJ_GEOM and geom.segid >= 0:
-                lookup[geom.segid + 1] = geom.objid
-        return rgb, depth_m, lookup[np.clip(segid, 0, self._scene.ngeom)]
+            drawn = self._scene.geoms[i]
+            if drawn.objtype == mujoco.mjtObj.mjOBJ_GEOM and drawn.objid == geom and drawn.segid >= 0:
+                target[drawn.segid + 1] = True
+        # The same triangles rasterise to bitwise the same depth in both passes, so where the geom is the
+        # nearest surface of the full pass the two buffers are equal; anything drawn in front of it there
+        # (the arm, absent from this pass) is nearer.
+        unoccluded = self._group_depth >= self._depth
+        return np.flipud(target[np.clip(segid, 0, self._scene.ngeom)] & unoccluded).copy()
 
     @staticmethod
     def _linear_depth(model: mujoco.MjModel, buffer: np.ndarray) -> np.ndarray:

@@ -13,6 +13,7 @@ import pytest
 import torch
 from lerobot.datasets import LeRobotDataset, lerobot_dataset
 from lerobot.datasets.dataset_reader import DatasetReader
+from lerobot.datasets.factory import resolve_delta_timestamps
 
 import lerobot_attention_dp3  # noqa: F401  (applies the backport, as for every user of the plugin)
 from lerobot_attention_dp3 import AttentionDP3Config, lerobot_backports
@@ -30,10 +31,7 @@ IMAGE_KEYS = 3  # colour, depth and mask of camera "front"
 
 def policy_delta_timestamps(meta) -> dict[str, list[float]]:
     """What lerobot-train asks for with the policy's defaults: observations at [-0.1, 0] s, 16 actions."""
-    cfg = AttentionDP3Config()
-    observation_keys = [k for k in meta.features if k.startswith("observation.")]
-    delta = {k: [i / meta.fps for i in cfg.observation_delta_indices] for k in observation_keys}
-    delta["action"] = [i / meta.fps for i in cfg.action_delta_indices]
+    delta = resolve_delta_timestamps(AttentionDP3Config(), meta)
     assert delta["observation.state"] == [-0.1, 0.0] and len(delta["action"]) == 16
     return delta
 

@@ -436,8 +436,9 @@ class SO101ClutterPickEnv(SO101GymEnv):
         """Render the camera and return one LeRobot frame (see the module docstring for keys and units).
 
         Costs one colour+depth pass plus, for the ground-truth mask, a segmentation pass of the cube's
-        geom group (86 ms in all at 320x240 on two CPU cores, where a segmentation pass of the whole
-        scene made it 130 ms); call it only for the steps whose observation is used.
+        geom group (82 ms in all at 320x240 on two CPU cores, `benchmarks/bench_sim_render.py`; about
+        125 ms with a segmentation pass of the whole scene); call it only for the steps whose
+        observation is used.
         """
         if self.layout is None:
             raise RuntimeError("render_observation() called before reset(): call env.reset(seed=...) first.")

@@ -100,9 +100,13 @@ class RGBDRenderer:
 
     def _visible_mask(self, model: mujoco.MjModel, data: mujoco.MjData, geom: int) -> np.ndarray:
         """(H, W) bool: where ``geom`` is drawn in a segmentation pass of its own group only and the full
-        pass just read (``self._depth``, MuJoCo's reversed-Z buffer: larger is nearer) saw nothing nearer."""
+        pass just read (``self._depth``, MuJoCo's reversed-Z buffer: larger is nearer) saw nothing nearer.
+        A geom of a group that the colour pass hides (3-5 by MuJoCo's default) is never visible."""
+        group = model.geom_group[geom]
+        if not self._option.geomgroup[group]:
+            return np.zeros((self.height, self.width), bool)
         self._group_option.geomgroup[:] = 0
-        self._group_option.geomgroup[model.geom_group[geom]] = 1
+        self._group_option.geomgroup[group] = 1
         mujoco.mjv_updateScene(
             model, data, self._group_option, self._perturb, self._camera, mujoco.mjtCatBit.mjCAT_ALL,
             self._scene,

@@ -133,3 +133,29 @@ def test_configs_with_a_per_tick_limit_still_load():
     assert cfg.safety_max_speed == [30.0] * 6 and cfg.safety_max_delta is None
     with pytest.raises(ValueError, match="not both"):
         config(AttentionDP3Config, safety_max_delta=[3.0] * 6, safety_max_speed=[30.0] * 6)
+
+
+def test_a_hold_logs_one_line_when_it_starts_and_one_when_it_ends(caplog):
+    guard = AttentionDP3ObservationGuardStep(camera="front", channel="log-lines", max_repeated_depth_frames=2)
+    state = torch.zeros(1, 2)
+
+    def tick(depth_value, state=state):
+        depth = torch.full((1, 1, 4, 4), depth_value, dtype=torch.int32)
+        guard._current_transition = {}
+        guard.observation({"observation.state": state, "observation.images.front_depth": depth})
+
+    with caplog.at_level("WARNING", logger="lerobot_attention_dp3.robot.safety"):
+        for _ in range(6):  # the 4th, 5th and 6th copies of one frame are stale
+            tick(500)
+        tick(501)
+        tick(502, state=torch.tensor([[math.nan, 0.0]]))
+        tick(503)
+    lines = [r.getMessage() for r in caplog.records]
+    assert guard.holds == 4
+    assert lines == [
+        "Holding the arm: stale depth: 'observation.images.front_depth' unchanged for 4 ticks "
+        "(max_repeated_depth_frames=2).",
+        "The observation is good again after 3 held ticks; the arm moves on.",
+        "Holding the arm: non-finite 'observation.state': [[nan, 0.0]].",
+        "The observation is good again after 1 held tick; the arm moves on.",
+    ]

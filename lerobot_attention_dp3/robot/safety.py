@@ -159,7 +159,8 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
 
     Reads ``observation.state`` (B, S) and ``observation.images.<camera>_depth`` (B, 1, H, W) raw uint16
     (or float) depth; ``observation.images.<camera>`` is substituted along with the depth on a lost
-    frame. Counters: ``holds`` (ticks flagged), ``last_reason``.
+    frame. Counters: ``holds`` (ticks flagged), ``last_reason``. It logs one line when a hold starts or
+    its cause changes, and one when the observation is good again; not one per held tick.
     """
 
     camera: str = "front"
@@ -203,6 +204,8 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
         self._repeats = 0
         self._rgb_digest: bytes | None = None
         self._rgb_repeats = 0
+        self._held_kinds: tuple[str, ...] = ()  # what the current hold is for; () on good ticks
+        self._held_ticks = 0
         self.shared.hold_reason = None
         self.shared.measured = None
         self.shared.measured_now = None
@@ -268,7 +271,7 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
         if bool(finite.all()):
             self._good[OBS_STATE] = state
         else:
-            faults.append((f"non-finite '{OBS_STATE}' {state.tolist()}", [OBS_STATE]))
+            faults.append((f"non-finite '{OBS_STATE}': {state.tolist()}", [OBS_STATE]))
         if self.depth_key not in observation:
             faults.append((f"missing '{self.depth_key}'", [self.depth_key, self.rgb_key]))
         else:
@@ -284,6 +287,10 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
                 faults.append((reason, [self.depth_key, self.rgb_key]))
         if not faults:
             channel.hold_reason = None
+            if self._held_kinds:
+                logger.warning("The observation is good again after %d held tick%s; the arm moves on.",
+                               self._held_ticks, "" if self._held_ticks == 1 else "s")
+            self._held_kinds, self._held_ticks = (), 0
             return observation
         reason = "; ".join(r for r, _ in faults)
         missing = [k for _, keys in faults for k in keys if k not in self._good and k != self.rgb_key]
@@ -298,8 +305,10 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
                     observation[key] = self._good[key]
         channel.hold_reason = reason
         self.holds += 1
-        if reason != self.last_reason:
+        kinds = tuple(r.split(":", 1)[0] for r, _ in faults)  # each reason without its changing figures
+        if kinds != self._held_kinds:
             logger.warning("Holding the arm: %s.", reason)
+        self._held_kinds, self._held_ticks = kinds, self._held_ticks + 1
         self.last_reason = reason
         return observation
 

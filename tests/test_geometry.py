@@ -150,6 +150,21 @@ def test_distance_field_equals_the_whole_image_transform():
         assert np.allclose(geometry.mask_distance_field(mask.astype(bool)), whole / whole.max(), atol=1e-6)
 
 
+def test_distance_field_is_exact_and_repeats_bit_for_bit():
+    rng = np.random.default_rng(7)
+    mask = np.zeros((40, 44), np.uint8)
+    cv2.ellipse(mask, (21, 19), (15, 11), 30.0, 0.0, 360.0, 1, -1)
+    mask[rng.random(mask.shape) < 0.03] = 0  # holes give many distinct square roots
+    inside, outside = np.argwhere(mask == 1), np.argwhere(np.pad(mask, 1) == 0) - 1
+    squared = ((inside[:, None, :] - outside[None, :, :]) ** 2).sum(-1).min(axis=1)  # brute force, px^2
+    exact = np.zeros(mask.shape, np.float32)
+    exact[tuple(inside.T)] = np.sqrt(squared.astype(np.float64)).astype(np.float32)
+    fields = [geometry.mask_distance_field(mask.astype(bool)) for _ in range(30)]
+    np.testing.assert_array_equal(fields[0], exact / exact.max())
+    for field in fields[1:]:  # OpenCV alone differs in the last bit on about half of such calls
+        np.testing.assert_array_equal(field, fields[0])
+
+
 def test_lookup_and_tri_field():
     image = torch.tensor([[0.0, 1.0], [2.0, 3.0]])
     uv = torch.tensor([[1, 0], [0, 1], [1, 1]])

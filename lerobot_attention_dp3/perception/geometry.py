@@ -200,7 +200,8 @@ def project_points(
 def mask_distance_field(mask: np.ndarray) -> np.ndarray:
     """Normalised Euclidean distance transform inside a binary mask (the paper's D(u, v)).
 
-    Uses OpenCV's exact (``DIST_MASK_PRECISE``) transform. The image border counts as background (the
+    Uses OpenCV's exact (``DIST_MASK_PRECISE``) transform, its values rounded to the correctly rounded
+    root of their integer squared distance, so one mask always gives the same bits. The image border counts as background (the
     mask is padded with one background pixel), so a mask covering the whole image gives finite distances
     instead of OpenCV's 1.8e19 sentinel. Only the mask's bounding box (plus that one-pixel ring) is
     transformed: for a pixel inside the box, clamping any background pixel into the ring gives a
@@ -221,6 +222,11 @@ def mask_distance_field(mask: np.ndarray) -> np.ndarray:
     r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
     box = np.pad(mask[r0:r1, c0:c1].astype(np.uint8), 1)
     distance = cv2.distanceTransform(box, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    # The exact transform's values are square roots of integers, but OpenCV (4.13 on x86) returns some
+    # of them one float32 ulp off on some calls and not on others, for the same mask: fields, and so
+    # training from one dataset, did not repeat run to run. Snap to the integer squared distance and take
+    # a correctly rounded root (exact for distances far beyond any image: the error is < 0.01 px^2).
+    distance = np.sqrt(np.rint(np.square(distance, dtype=np.float64))).astype(np.float32)
     field[r0:r1, c0:c1] = distance / distance.max()
     return field
 

@@ -201,11 +201,11 @@ def mask_distance_field(mask: np.ndarray) -> np.ndarray:
     """Normalised Euclidean distance transform inside a binary mask (the paper's D(u, v)).
 
     Uses OpenCV's exact (``DIST_MASK_PRECISE``) transform, its values rounded to the correctly rounded
-    root of their integer squared distance, so one mask always gives the same bits. The image border counts as background (the
-    mask is padded with one background pixel), so a mask covering the whole image gives finite distances
-    instead of OpenCV's 1.8e19 sentinel. Only the mask's bounding box (plus that one-pixel ring) is
-    transformed: for a pixel inside the box, clamping any background pixel into the ring gives a
-    background pixel at most as far, so the result equals the whole-image transform.
+    root of their integer squared distance, so one mask always gives the same bits. The image border
+    counts as background (the mask is padded with one background pixel), so a mask covering the whole
+    image gives finite distances instead of OpenCV's 1.8e19 sentinel. Only the mask's bounding box (plus
+    that one-pixel ring) is transformed: for a pixel inside the box, clamping any background pixel into
+    the ring gives a background pixel at most as far, so the result equals the whole-image transform.
 
     Args:
         mask: (H, W) bool or {0, 1} array.

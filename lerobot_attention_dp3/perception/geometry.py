@@ -225,7 +225,8 @@ def mask_distance_field(mask: np.ndarray) -> np.ndarray:
     # The exact transform's values are square roots of integers, but OpenCV (4.13 on x86) returns some
     # of them one float32 ulp off on some calls and not on others, for the same mask: fields, and so
     # training from one dataset, did not repeat run to run. Snap to the integer squared distance and take
-    # a correctly rounded root (exact for distances far beyond any image: the error is < 0.01 px^2).
+    # a correctly rounded root (exact up to about 1400 px from the background: one ulp off moves d^2 by
+    # 2.4e-7 d^2 px^2, under 0.5).
     distance = np.sqrt(np.rint(np.square(distance, dtype=np.float64))).astype(np.float32)
     field[r0:r1, c0:c1] = distance / distance.max()
     return field

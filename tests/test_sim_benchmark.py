@@ -7,6 +7,7 @@ import pytest
 
 from lerobot_attention_dp3.sim.benchmark import (
     claims_markdown,
+    claims_per_policy,
     main,
     mask_condition,
     paper_claims,
@@ -47,6 +48,22 @@ def test_paper_claims_pool_levels_4_and_5_with_fisher_exact():
     assert not small["robust_to_clutter"]  # attention loses 0.5 from 0 to 5
     assert paper_claims({"attention_dp3": attention}) is None
     assert paper_claims({"dp3": summary_of({0: (1, 2)}), "attention_dp3": summary_of({0: (1, 2)})}) is None
+
+
+def test_every_policy_is_tested_against_dp3():
+    summary = {
+        "dp3": summary_of({0: (40, 50), 4: (20, 50), 5: (15, 50)}),
+        "attention_dp3": summary_of({0: (42, 50), 4: (36, 50), 5: (37, 50)}),
+        "attn_geometric / hsv": summary_of({0: (30, 50), 4: (10, 50), 5: (5, 50)}),  # pooled 15/100
+        "attn_target_points": summary_of({0: (30, 50), 3: (10, 50)}),  # no level 4 or 5: not tested
+    }
+    claims = claims_per_policy(summary)
+    assert list(claims) == ["attention_dp3", "attn_geometric / hsv"]
+    worse = claims["attn_geometric / hsv"]
+    assert worse["baseline"] == "dp3" and worse["difference"] == pytest.approx(-0.20)
+    assert not worse["ahead_by_margin"] and not worse["robust_to_clutter"]  # drops 0.50, as dp3 does
+    assert "attn_geometric / hsv against dp3:" in claims_markdown(worse)
+    assert claims_per_policy({"attention_dp3": summary["attention_dp3"]}) == {}
 
 
 def test_mask_conditions():

@@ -292,10 +292,17 @@ def paper_claims(summary: dict, baseline: str = "dp3", policy: str = "attention_
     }
 
 
+def claims_per_policy(summary: dict, baseline: str = "dp3") -> dict[str, dict]:
+    """:func:`paper_claims` for every entry of a :func:`summarise` result but the baseline (attention_dp3,
+    the extensions, each mask condition) that has the levels they need, by entry name."""
+    tested = {name: paper_claims(summary, baseline, name) for name in summary if name != baseline}
+    return {name: claims for name, claims in tested.items() if claims is not None}
+
+
 def claims_markdown(claims: dict) -> str:
     """A few lines of markdown stating the :func:`paper_claims` result."""
-    lines = ["", "The paper's claims under clutter:", ""]
     pooled, base, attn = claims["pooled"], claims["baseline"], claims["policy"]
+    lines = ["", f"The paper's claims under clutter, {attn} against {base}:", ""]
     counts = {name: f"{pooled[name]['successes']}/{pooled[name]['episodes']}" for name in (base, attn)}
     lines.append(
         f"- At 4-5 distractors pooled, {attn} {counts[attn]} against {base} {counts[base]}: difference "
@@ -387,10 +394,16 @@ def run(args: argparse.Namespace) -> dict:
             results[name] = evaluate_variant(checkpoint, mask, eval_file, args)
     summary = summarise(results, args.levels)
     meta = {k: v for k, v in vars(args).items() if k not in ("func", "output")}  # no machine paths
-    claims = paper_claims(summary)
-    results_json = {"config": meta, "results": summary, "paper_claims": claims}
+    claims = claims_per_policy(summary)
+    results_json = {
+        "config": meta,
+        "results": summary,
+        "paper_claims": claims.pop("attention_dp3", None),
+        "other_claims": claims,  # the extensions and mask conditions, each against dp3
+    }
     (output / "results.json").write_text(json.dumps(results_json, indent=2) + "\n")
-    table = markdown_table(summary, args.levels) + (claims_markdown(claims) if claims else "")
+    tested = [c for c in (results_json["paper_claims"], *claims.values()) if c is not None]
+    table = markdown_table(summary, args.levels) + "".join(claims_markdown(c) for c in tested)
     (output / "results.md").write_text(table)
     plot(summary, args.levels, output / "clutter.png")
     if curves:

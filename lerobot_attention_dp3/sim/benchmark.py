@@ -431,9 +431,9 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--eval-episodes", type=int, default=50, help="evaluation episodes per level")
     p.add_argument(
-        "--steps", type=int, default=9000,
-        help="training steps per policy (with the other defaults, dp3 34/50 and attention_dp3 31/50 at 0 "
-             "distractors in BENCHMARKS.md's recipe runs)",
+        "--steps", type=int, default=12000,
+        help="training steps per policy (with the other defaults, dp3 41/50 and attention_dp3 36/50 at 0 "
+             "distractors through this benchmark; at 9000 steps 35/50 and 29/50: BENCHMARKS.md)",
     )
     p.add_argument("--save-freq", type=int, default=3000, help="checkpoint every this many steps")
     p.add_argument(

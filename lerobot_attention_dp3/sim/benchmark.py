@@ -472,16 +472,18 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu")
     p.add_argument(
         "--quick", action="store_true",
-        help="the README's main job: Attention-DP3 only, 10 demonstrations, two observation frames, 300 "
-        "training steps, 10 episodes at 0 and 3 distractors",
+        help="the README's main job: Attention-DP3 with the geometric field encoders (attn_geometric) only, "
+        "30 demonstrations, 2000 training steps, 10 episodes at 0 and 3 distractors",
     )
     return p
 
 
-# The main job's settings, as the README's figures for it were measured.
-QUICK = {"variants": ["attention_dp3"], "episodes": 10, "steps": 300, "save_freq": 300, "batch_size": 16,
-         "levels": [0, 3], "eval_episodes": 10, "curve_episodes": 0, "n_obs_steps": 2,
-         "steps_after_success": 0}
+# The main job's settings, as the README's figures for it were measured: the smallest budget measured
+# at which a policy picks the cube in about 15 minutes on a 2-core CPU. The paper's field encoders pick
+# it in 1 of 10 episodes at this budget; the geometric ones learn faster (BENCHMARKS.md, "The main job's
+# budget"). Everything else is the benchmark's default recipe.
+QUICK = {"variants": ["attn_geometric"], "episodes": 30, "steps": 2000, "save_freq": 2000, "batch_size": 16,
+         "levels": [0, 3], "eval_episodes": 10, "curve_episodes": 0}
 
 
 def main(argv: list[str] | None = None) -> None:

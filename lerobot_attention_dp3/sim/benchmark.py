@@ -478,10 +478,10 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-# The main job's settings, as the README's figures for it were measured: the smallest budget measured
-# at which a policy picks the cube in about 15 minutes on a 2-core CPU. The paper's field encoders pick
-# it in 1 of 10 episodes at this budget; the geometric ones learn faster (BENCHMARKS.md, "The main job's
-# budget"). Everything else is the benchmark's default recipe.
+# The main job's settings, as the README's figures for it were measured: about 15 minutes on a 2-core
+# CPU, after which the policy picks the cube. At this budget the paper's field encoders pick it in 1 of
+# 10 episodes and the geometric ones in 4 (BENCHMARKS.md, "The main job's budget"). Everything else is
+# the benchmark's default recipe.
 QUICK = {"variants": ["attn_geometric"], "episodes": 30, "steps": 2000, "save_freq": 2000, "batch_size": 16,
          "levels": [0, 3], "eval_episodes": 10, "curve_episodes": 0}
 

@@ -123,4 +123,6 @@ def test_miniature_benchmark_writes_json_table_and_plot(tmp_path):
     ]
     with pytest.raises(SystemExit, match="joint actions but --action-space is ee_delta"):
         main(["--output", str(out), "--variants", "attention_dp3", "--action-space", "ee_delta",
-              "--steps", "2"])
+              "--episodes", "2", "--steps", "2"])
+    with pytest.raises(SystemExit, match="holds 2 demonstrations but --episodes is 30"):
+        main(["--output", str(out), "--quick"])  # an output folder of another recording is not reused

@@ -353,16 +353,23 @@ def plot(summary: dict, levels: list[int], path: Path) -> None:
                    "SO-101 pick under clutter (simulation)", path, xticks=levels)
 
 
-def _check_dataset_action_space(dataset: Path, action_space: str) -> None:
-    """Refuse to reuse a dataset folder recorded in another action space (the benchmark resumes by folder)."""
+def _check_dataset_matches(dataset: Path, args: argparse.Namespace) -> None:
+    """Refuse to reuse a dataset folder recorded in another action space or with another number of
+    demonstrations: the benchmark resumes by folder, so a stale one would otherwise be trained on."""
     from lerobot_attention_dp3.sim.env import ACTION_SPACES
 
-    names = json.loads((dataset / "meta" / "info.json").read_text())["features"]["action"]["names"]
-    if list(names) != list(ACTION_SPACES[action_space]):
+    info = json.loads((dataset / "meta" / "info.json").read_text())
+    names = info["features"]["action"]["names"]
+    problems = []
+    if list(names) != list(ACTION_SPACES[args.action_space]):
         recorded = next((k for k, v in ACTION_SPACES.items() if list(v) == list(names)), names)
+        problems.append(f"{recorded} actions but --action-space is {args.action_space}")
+    if info["total_episodes"] != args.episodes:
+        problems.append(f"{info['total_episodes']} demonstrations but --episodes is {args.episodes}")
+    if problems:
         raise SystemExit(
-            f"error: {dataset} holds {recorded} actions but --action-space is {action_space}: use another "
-            "--output for this action space, or delete the folder to record it again."
+            f"error: {dataset} holds {' and '.join(problems)}: use another --output for these settings, "
+            "or delete the folder to record it again."
         )
 
 
@@ -380,7 +387,7 @@ def run(args: argparse.Namespace) -> dict:
             camera=RGBDCameraConfig(width=args.width, height=args.height), dart_sigma=args.dart_sigma,
             action_space=args.action_space, steps_after_success=args.steps_after_success,
         ))
-    _check_dataset_action_space(dataset, args.action_space)
+    _check_dataset_matches(dataset, args)
     results, curves = {}, {}
     for variant in args.variants:
         run_dir = output / "train" / variant

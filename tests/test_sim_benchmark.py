@@ -77,12 +77,13 @@ def test_mask_conditions():
 @pytest.mark.slow
 def test_miniature_benchmark_writes_json_table_and_plot(tmp_path):
     out = tmp_path / "bench"
-    main([
+    mini = [
         "--output", str(out), "--variants", "attention_dp3", "--episodes", "2", "--steps", "2",
         "--save-freq", "2", "--batch-size", "4", "--unet-preset", "tiny", "--num-points", "128",
-        "--eval-episodes", "1", "--levels", "0", "3", "--max-episode-steps", "12", "--width", "160",
-        "--height", "120", "--curve-episodes", "2", "--steps-after-success", "3",
-    ])
+        "--eval-episodes", "1", "--max-episode-steps", "12", "--width", "160", "--height", "120",
+        "--curve-episodes", "2", "--steps-after-success", "3",
+    ]
+    main([*mini, "--levels", "0", "3"])
     saved = json.loads((out / "results.json").read_text())
     assert saved["config"]["action_space"] == "joint"  # the real arm's action space by default
     assert saved["config"]["steps_after_success"] == 3
@@ -105,24 +106,29 @@ def test_miniature_benchmark_writes_json_table_and_plot(tmp_path):
     assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     eval_file = out / "eval" / "attention_dp3__gt.json"
     before = eval_file.stat().st_mtime
-    main(["--output", str(out), "--variants", "attention_dp3", "--episodes", "2", "--steps", "2",
-          "--save-freq", "2", "--batch-size", "4", "--unet-preset", "tiny", "--num-points", "128",
-          "--eval-episodes", "1", "--levels", "0", "3", "--max-episode-steps", "12", "--width", "160",
-          "--height", "120", "--curve-episodes", "2"])
+    main([*mini, "--levels", "0", "3"])
     assert eval_file.stat().st_mtime == before  # a complete stage is not run again
     first = json.loads(eval_file.read_text())
-    main(["--output", str(out), "--variants", "attention_dp3", "--episodes", "2", "--steps", "2",
-          "--save-freq", "2", "--batch-size", "4", "--unet-preset", "tiny", "--num-points", "128",
-          "--eval-episodes", "1", "--levels", "0", "3", "5", "--max-episode-steps", "12", "--width", "160",
-          "--height", "120", "--curve-episodes", "2"])
+    main([*mini, "--levels", "0", "3", "5"])
     grown = json.loads(eval_file.read_text())  # only level 5 was evaluated; levels 0 and 3 kept as they were
     assert [row["level"] for row in grown["levels"]] == [0, 3, 5]
     assert grown["levels"][:2] == first["levels"] and grown["steps"] > first["steps"]
     assert sorted(json.loads((out / "results.json").read_text())["results"]["attention_dp3"]["levels"]) == [
         "0", "3", "5"
     ]
-    with pytest.raises(SystemExit, match="joint actions but --action-space is ee_delta"):
-        main(["--output", str(out), "--variants", "attention_dp3", "--action-space", "ee_delta",
-              "--episodes", "2", "--steps", "2"])
+    # An output folder recorded with other settings is refused before anything trains on it.
     with pytest.raises(SystemExit, match="holds 2 demonstrations but --episodes is 30"):
-        main(["--output", str(out), "--quick"])  # an output folder of another recording is not reused
+        main(["--output", str(out), "--quick"])
+    with pytest.raises(SystemExit) as refused:
+        main([*mini, "--seed", "1", "--dart-sigma", "0.2", "--width", "320", "--height", "240"])
+    for text in ("base seed 0 but --seed is 1", "DART noise 0.1 but --dart-sigma is 0.2",
+                 "160x120 images but --width/--height are 320x240"):
+        assert text in str(refused.value)
+    assert "steps after each success" not in str(refused.value)
+    with pytest.raises(SystemExit, match="3 steps after each success but --steps-after-success is 10"):
+        main([*mini[:-2], "--levels", "0"])
+    # A dataset recorded before meta/recording.json existed is checked on what meta/info.json holds.
+    (out / "dataset" / "meta" / "recording.json").unlink()
+    with pytest.raises(SystemExit, match="joint actions but --action-space is ee_delta"):
+        main([*mini, "--action-space", "ee_delta", "--dart-sigma", "0.2"])
+    main([*mini, "--levels", "0", "3", "5", "--dart-sigma", "0.2"])  # not recorded there: not checked

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -21,7 +22,14 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_attention_dp3.perception.calibration import CameraCalibration
 from lerobot_attention_dp3.sim import TASK, RGBDCameraConfig, SO101ClutterPickEnv
-from lerobot_attention_dp3.sim.record import RecordConfig, main, record_dataset
+from lerobot_attention_dp3.sim.record import (
+    RECORDING_SCHEMA,
+    RecordConfig,
+    main,
+    read_recording_settings,
+    record_dataset,
+    recording_settings,
+)
 
 CAMERA = RGBDCameraConfig(width=160, height=120)
 KEY = "observation.images.front"
@@ -59,6 +67,23 @@ def test_two_episode_dataset_reads_back_with_the_right_keys(recorded):
         assert text in card
     saved = CameraCalibration.load(config.root / "calibration.json")
     assert (saved.color.width, saved.color.height) == (160, 120)
+    record = json.loads((config.root / "meta" / "recording.json").read_text())
+    assert record["schema"] == RECORDING_SCHEMA
+    assert record["episode_seeds"] == list(summary.episode_seeds)
+    assert record["failed_attempts"] == summary.failed_attempts
+    settings = read_recording_settings(config.root)
+    assert settings == recording_settings(config)
+    assert settings["seed"] == 3 and settings["distractors"] == [1, 2] and settings["dart_sigma"] == 0.1
+    assert (settings["camera"]["width"], settings["camera"]["height"]) == (160, 120)
+    assert "root" not in settings and "image_writer_threads" not in settings
+
+
+def test_recording_settings_are_read_or_refused(tmp_path):
+    assert read_recording_settings(tmp_path) is None  # recorded by another tool: nothing to compare
+    (tmp_path / "meta").mkdir()
+    (tmp_path / "meta" / "recording.json").write_text(json.dumps({"schema": "other/1", "settings": {}}))
+    with pytest.raises(ValueError, match="schema 'other/1'"):
+        read_recording_settings(tmp_path)
 
 
 def test_frames_match_a_replay_of_the_recorded_seed(recorded):

@@ -353,40 +353,82 @@ def plot(summary: dict, levels: list[int], path: Path) -> None:
                    "SO-101 pick under clutter (simulation)", path, xticks=levels)
 
 
-def _check_dataset_matches(dataset: Path, args: argparse.Namespace) -> None:
-    """Refuse to reuse a dataset folder recorded in another action space or with another number of
-    demonstrations: the benchmark resumes by folder, so a stale one would otherwise be trained on."""
-    from lerobot_attention_dp3.sim.env import ACTION_SPACES
+# How a recorded setting that differs from the benchmark's is named: its value, and the flag that sets it.
+_RECORDED_AS = {
+    "num_episodes": ("{} demonstrations", "--episodes"),
+    "action_space": ("{} actions", "--action-space"),
+    "seed": ("base seed {}", "--seed"),
+    "dart_sigma": ("DART noise {}", "--dart-sigma"),
+    "steps_after_success": ("{} steps after each success", "--steps-after-success"),
+}
 
+
+def _record_config(dataset: Path, args: argparse.Namespace):
+    """The recording the benchmark makes of ``dataset`` with ``args``."""
+    from lerobot_attention_dp3.sim.record import RecordConfig
+    from lerobot_attention_dp3.sim.scene import RGBDCameraConfig
+
+    return RecordConfig(
+        root=dataset, repo_id=REPO_ID, num_episodes=args.episodes, seed=args.seed,
+        camera=RGBDCameraConfig(width=args.width, height=args.height), dart_sigma=args.dart_sigma,
+        action_space=args.action_space, steps_after_success=args.steps_after_success,
+    )
+
+
+def _recorded_settings(dataset: Path) -> dict:
+    """The dataset's recording settings; for one without ``meta/recording.json`` (recorded before the
+    file existed) the two that ``meta/info.json`` holds: the action space and the number of episodes."""
+    from lerobot_attention_dp3.sim.env import ACTION_SPACES
+    from lerobot_attention_dp3.sim.record import read_recording_settings
+
+    settings = read_recording_settings(dataset)
+    if settings is not None:
+        return settings
     info = json.loads((dataset / "meta" / "info.json").read_text())
-    names = info["features"]["action"]["names"]
+    names = list(info["features"]["action"]["names"])
+    action_space = next((k for k, v in ACTION_SPACES.items() if list(v) == names), names)
+    return {"num_episodes": info["total_episodes"], "action_space": action_space}
+
+
+def _size(camera: dict) -> str:
+    return f"{camera['width']}x{camera['height']}"
+
+
+def _check_dataset_matches(dataset: Path, args: argparse.Namespace) -> None:
+    """Refuse to reuse a dataset folder recorded with other settings (demonstrations, action space,
+    seed, DART noise, steps after success, camera): the benchmark resumes by folder, so a stale one would
+    otherwise be trained on."""
+    from lerobot_attention_dp3.sim.record import recording_settings
+
+    expected = recording_settings(_record_config(dataset, args))
     problems = []
-    if list(names) != list(ACTION_SPACES[args.action_space]):
-        recorded = next((k for k, v in ACTION_SPACES.items() if list(v) == list(names)), names)
-        problems.append(f"{recorded} actions but --action-space is {args.action_space}")
-    if info["total_episodes"] != args.episodes:
-        problems.append(f"{info['total_episodes']} demonstrations but --episodes is {args.episodes}")
+    for key, recorded in _recorded_settings(dataset).items():
+        wanted = expected.get(key)
+        if recorded == wanted:
+            continue
+        if key in _RECORDED_AS:
+            text, flag = _RECORDED_AS[key]
+            problems.append(f"{text.format(recorded)} but {flag} is {wanted}")
+        elif key == "camera" and _size(recorded) != _size(wanted):
+            problems.append(f"{_size(recorded)} images but --width/--height are {_size(wanted)}")
+        else:
+            problems.append(f"{key} {recorded} where the benchmark records {wanted}")
     if problems:
         raise SystemExit(
-            f"error: {dataset} holds {' and '.join(problems)}: use another --output for these settings, "
+            f"error: {dataset} holds {'; '.join(problems)}: use another --output for these settings, "
             "or delete the folder to record it again."
         )
 
 
 def run(args: argparse.Namespace) -> dict:
-    from lerobot_attention_dp3.sim.record import RecordConfig, record_dataset
-    from lerobot_attention_dp3.sim.scene import RGBDCameraConfig
+    from lerobot_attention_dp3.sim.record import record_dataset
 
     output = Path(args.output).resolve()
     output.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     dataset = output / "dataset"
     if not dataset.exists():
-        record_dataset(RecordConfig(
-            root=dataset, repo_id=REPO_ID, num_episodes=args.episodes, seed=args.seed,
-            camera=RGBDCameraConfig(width=args.width, height=args.height), dart_sigma=args.dart_sigma,
-            action_space=args.action_space, steps_after_success=args.steps_after_success,
-        ))
+        record_dataset(_record_config(dataset, args))
     _check_dataset_matches(dataset, args)
     results, curves = {}, {}
     for variant in args.variants:
@@ -456,8 +498,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--steps-after-success", type=int, default=10,
         help="control steps each demonstration goes on recording after the step that succeeds (the end "
-             "of the lift and the hold; with 0 the policies stop lifting just short of the success height); "
-             "a dataset already in --output is reused as it was recorded",
+             "of the lift and the hold; with 0 the policies stop lifting just short of the success height)",
     )
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--unet-preset", default="small", help="small on CPU; dp3 for the paper's U-Net on a GPU")

@@ -14,8 +14,10 @@ the expert fails are discarded and the next seed is tried.
 Deterministic for a ``--seed``: attempt ``i`` uses episode seed ``seed * 100000 + i``. Safe to interrupt:
 the dataset is written into a hidden ``.<name>.partial`` folder beside ``--root`` and renamed when it is
 complete; an interrupted run leaves no folder at ``--root`` (and the next run replaces the partial one).
-The dataset folder also gets a dataset card (``README.md``) and the camera calibration
-(``calibration.json``).
+The dataset folder also gets a dataset card (``README.md``), the camera calibration
+(``calibration.json``) and the recording settings in machine-readable form (``meta/recording.json``:
+every :class:`RecordConfig` field that decides what the dataset holds, the kept episode seeds and the
+number of failed attempts), which tools that reuse a dataset check against their own settings.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import json
 import shlex
 import shutil
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -53,6 +55,8 @@ SEED_STRIDE = 100_000
 _MAX_SEED = 10_000
 VIDEO_DEPTH_TOLERANCE_MM = 5.0  # median read-back error of LeRobot's quantised depth video at ~0.5 m
 _DART_STREAM = 0xDA27  # separates the noise stream from the layout stream of the same episode seed
+RECORDING_FILE = Path("meta") / "recording.json"  # relative to the dataset folder
+RECORDING_SCHEMA = "lerobot_attention_dp3.sim_recording/1"
 
 
 @dataclass(frozen=True)
@@ -127,6 +131,35 @@ class RecordSummary:
     failed_attempts: int
     frames: int
     episode_seeds: tuple[int, ...]
+
+
+def recording_settings(config: RecordConfig) -> dict:
+    """The settings that decide what ``config`` records, as ``meta/recording.json`` stores them: every
+    field but where the dataset goes (``root``, ``repo_id``, ``overwrite``) and how fast it is written
+    (``image_writer_threads``); tuples become lists, as they read back from JSON."""
+    settings = asdict(config)
+    for key in ("root", "repo_id", "overwrite", "image_writer_threads"):
+        del settings[key]
+    return json.loads(json.dumps(settings))
+
+
+def read_recording_settings(root: Path) -> dict | None:
+    """The settings the dataset at ``root`` was recorded with (:func:`recording_settings`), or ``None``
+    when it has no ``meta/recording.json`` (recorded by another tool, or by a version before the file).
+
+    Raises:
+        ValueError: the file is not a recording record of this package.
+    """
+    path = Path(root) / RECORDING_FILE
+    if not path.is_file():
+        return None
+    record = json.loads(path.read_text())
+    if record.get("schema") != RECORDING_SCHEMA:
+        raise ValueError(
+            f"{path} has schema {record.get('schema')!r}, not {RECORDING_SCHEMA!r}: it was not written by "
+            "lerobot_attention_dp3.sim.record; delete it or record the dataset again."
+        )
+    return record["settings"]
 
 
 def _partial_dir(root: Path) -> Path:
@@ -245,6 +278,9 @@ def record_dataset(config: RecordConfig, progress: bool = True, command: str | N
     summary = RecordSummary(root, len(seeds), failed, frames, tuple(seeds))
     made_by = command or f"record_dataset({config!r})"
     (partial / "README.md").write_text(dataset_card(config, summary, calibration.to_dict(), made_by))
+    record = {"schema": RECORDING_SCHEMA, "settings": recording_settings(config),
+              "episode_seeds": list(seeds), "failed_attempts": failed}
+    (partial / RECORDING_FILE).write_text(json.dumps(record, indent=2) + "\n")
     if root.exists():
         shutil.rmtree(root)
     partial.rename(root)
@@ -383,6 +419,7 @@ top. Metres.
   `action` is the clean expert action.
 - Seeds: base seed {config.seed}; attempt i uses episode seed {config.seed} * {SEED_STRIDE} + i. Kept
   episode seeds: {list(summary.episode_seeds)}; {summary.failed_attempts} failed attempts were discarded.
+- `{RECORDING_FILE.as_posix()}` holds these settings, the seeds and the failed attempts as JSON.
 """
 
 

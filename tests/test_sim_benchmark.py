@@ -131,4 +131,10 @@ def test_miniature_benchmark_writes_json_table_and_plot(tmp_path):
     (out / "dataset" / "meta" / "recording.json").unlink()
     with pytest.raises(SystemExit, match="joint actions but --action-space is ee_delta"):
         main([*mini, "--action-space", "ee_delta", "--dart-sigma", "0.2"])
+    with pytest.raises(SystemExit, match="160x120 images but --width/--height are 320x240"):
+        main([*mini, "--width", "320", "--height", "240"])
     main([*mini, "--levels", "0", "3", "5", "--dart-sigma", "0.2"])  # not recorded there: not checked
+    # A meta/recording.json this package did not write is named in a one-line error, not a traceback.
+    (out / "dataset" / "meta" / "recording.json").write_text('{"schema": "someone_else/2"}')
+    with pytest.raises(SystemExit, match=r"^error: .*recording\.json has schema 'someone_else/2'"):
+        main(mini)

@@ -375,19 +375,29 @@ def _record_config(dataset: Path, args: argparse.Namespace):
     )
 
 
-def _recorded_settings(dataset: Path) -> dict:
+def _recorded_settings(dataset: Path, camera: str) -> dict:
     """The dataset's recording settings; for one without ``meta/recording.json`` (recorded before the
-    file existed) the two that ``meta/info.json`` holds: the action space and the number of episodes."""
+    file existed) what ``meta/info.json`` holds: the action space, the number of episodes and the size of
+    the ``camera``'s images."""
     from lerobot_attention_dp3.sim.env import ACTION_SPACES
     from lerobot_attention_dp3.sim.record import read_recording_settings
 
-    settings = read_recording_settings(dataset)
+    try:
+        settings = read_recording_settings(dataset)
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from None
     if settings is not None:
         return settings
     info = json.loads((dataset / "meta" / "info.json").read_text())
-    names = list(info["features"]["action"]["names"])
+    features = info["features"]
+    names = list(features["action"]["names"])
     action_space = next((k for k, v in ACTION_SPACES.items() if list(v) == names), names)
-    return {"num_episodes": info["total_episodes"], "action_space": action_space}
+    settings = {"num_episodes": info["total_episodes"], "action_space": action_space}
+    image = features.get(f"observation.images.{camera}")
+    if image is not None:
+        height, width = image["shape"][:2]
+        settings["camera"] = {"width": width, "height": height}
+    return settings
 
 
 def _size(camera: dict) -> str:
@@ -402,8 +412,10 @@ def _check_dataset_matches(dataset: Path, args: argparse.Namespace) -> None:
 
     expected = recording_settings(_record_config(dataset, args))
     problems = []
-    for key, recorded in _recorded_settings(dataset).items():
+    for key, recorded in _recorded_settings(dataset, expected["camera"]["name"]).items():
         wanted = expected.get(key)
+        if key == "camera":  # an older dataset's record holds only the image size
+            wanted = {field: wanted.get(field) for field in recorded}
         if recorded == wanted:
             continue
         if key in _RECORDED_AS:

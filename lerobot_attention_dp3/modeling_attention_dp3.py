@@ -186,8 +186,28 @@ class GatedFieldPooling(nn.Module):
         self.fuse = nn.Linear(num_fields * out_dim, out_dim)
 
     def forward(self, fields: Tensor, features: Tensor) -> Tensor:
-        pooled = [(fields[..., i : i + 1] * features).amax(dim=-2) for i in range(fields.shape[-1])]
-        return self.fuse(torch.cat([head(z) for head, z in zip(self.heads, pooled, strict=True)], dim=-1))
+        pooled = self.gated_max(fields, features)
+        return self.fuse(torch.cat([head(pooled[:, i]) for i, head in enumerate(self.heads)], dim=-1))
+
+    @staticmethod
+    def gated_max(fields: Tensor, features: Tensor) -> Tensor:
+        """``max_n fields[b, n, i] * features[b, n, c]`` for each field ``i``: ``(B, N, k)``, ``(B, N, C)``
+        -> ``(B, k, C)``.
+
+        Finds the winning point of each field and channel without autograd, then recomputes only those
+        ``k * C`` products with it. The value is bit-identical to ``amax`` of the ``(B, N, k, C)``
+        products, and the backward pass is one scatter into ``features``' gradient instead of the
+        products' and the max's backward over every point (BENCHMARKS.md, "Training speed"). The
+        gradient is ``max``'s: where points tie on a channel one of them gets it; the features end in
+        ReLU, so ties are zeros with zero gradient in practice.
+        """
+        b, n, c = features.shape
+        with torch.no_grad():
+            # (B, k, C) point index; max's indices cost half of argmax's on a CPU (torch 2.x)
+            winner = (fields.unsqueeze(-1) * features.unsqueeze(-2)).max(dim=1).indices
+        flat = winner * c + torch.arange(c, device=features.device)
+        chosen = features.reshape(b, n * c).take_along_dim(flat.flatten(1), dim=1).view(b, -1, c)
+        return chosen * fields.transpose(1, 2).take_along_dim(winner, dim=2)
 
 
 class AttentionDP3Model(nn.Module):

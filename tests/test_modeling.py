@@ -162,6 +162,28 @@ def test_gated_pooling_pools_each_fields_points_of_the_point_features():
     torch.testing.assert_close(encoder(empty, features), expected)
 
 
+def test_gated_max_matches_amax_of_the_products_and_sends_each_gradient_to_the_winning_point():
+    """The gathered max equals amax over every point's product bit for bit, and its gradient reaches only
+    the winning point of each field and channel, scaled by that point's field value."""
+    features = torch.tensor([[[1.0, 5.0], [2.0, 0.0], [4.0, 1.0], [0.5, 3.0]]], requires_grad=True)
+    fields = torch.tensor([[[1.0, 0.25, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [1.0, 1.0, 0.0]]])
+    pooled = GatedFieldPooling.gated_max(fields, features)
+    expected = (fields.unsqueeze(-1) * features.unsqueeze(-2)).amax(dim=1)
+    assert torch.equal(pooled, expected)
+    assert torch.equal(pooled.detach(), torch.tensor([[[1.0, 5.0], [0.5, 3.0], [4.0, 1.0]]]))
+    pooled.sum().backward()
+    # Targetness: point 0 wins both channels (1 and 5); saliency: point 3 wins both (0.5 against
+    # 0.25 * 1, 3 against 0.25 * 5); backgroundness: point 2 wins both (4 and 1).
+    expected_grad = torch.tensor([[[1.0, 1.0], [0.0, 0.0], [1.0, 1.0], [1.0, 1.0]]])
+    torch.testing.assert_close(features.grad, expected_grad)
+    random_features = torch.rand(3, 64, 16, generator=torch.Generator().manual_seed(0)).requires_grad_()
+    random_fields = torch.rand(3, 64, 3, generator=torch.Generator().manual_seed(1))
+    reference = random_features.detach().clone().requires_grad_()
+    (GatedFieldPooling.gated_max(random_fields, random_features) ** 2).sum().backward()
+    ((random_fields.unsqueeze(-1) * reference.unsqueeze(-2)).amax(dim=1) ** 2).sum().backward()
+    torch.testing.assert_close(random_features.grad, reference.grad)
+
+
 def test_gated_branch_sees_where_the_target_is_and_reuses_the_point_encoder():
     """Moving the target's fields to other points changes the gated branch's output (the pooled features
     are functions of xyz), and the branch adds no per-point layer: only per-field heads and the fusion."""

@@ -57,8 +57,12 @@ def test_every_row_of_a_batch_is_limited_and_held_on_its_own():
     torch.testing.assert_close(out, torch.tensor([[15.0, 50.0], [-40.0, 0.0]]))
     out = step.action(torch.tensor([[20.0, 50.0], [-80.0, 20.0]]))
     torch.testing.assert_close(out, torch.tensor([[20.0, 50.0], [-45.0, 10.0]]))
+    # A chunk (B, T, A), as the RTC engine postprocesses it: its steps are limited in order (not as rows),
+    # starting from the position measured at its observation (12 and -44), not from the last command.
+    observe(guard, [[12.0, 50.0], [-44.0, 10.0]])
     chunk = step.action(torch.tensor([[[30.0, 50.0], [30.0, 50.0]], [[-90.0, 0.0], [-90.0, 0.0]]]))
-    torch.testing.assert_close(chunk[:, :, 0], torch.tensor([[25.0, 30.0], [-50.0, -55.0]]))
+    torch.testing.assert_close(chunk[:, :, 0], torch.tensor([[17.0, 22.0], [-49.0, -54.0]]))
+    torch.testing.assert_close(chunk[:, :, 1], torch.tensor([[50.0, 50.0], [0.0, 0.0]]))
 
 
 def test_two_loads_of_one_checkpoint_keep_separate_state():

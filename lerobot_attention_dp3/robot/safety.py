@@ -322,8 +322,14 @@ class AttentionDP3ActionSafetyStep(PolicyActionProcessorStep):
     (degrees for SO-101 body joints, 0-100 for its gripper); ``max_speed`` per second, so each command
     moves at most ``max_speed / fps`` from the previous one at the control rate ``fps``. Input and output:
     ``(B, A)`` unnormalised actions, each row limited against its own previous command, or ``(B, T, A)``
-    chunks whose steps are limited in order. Counters: ``holds``, ``clamped`` (ticks where a limit
-    changed the action).
+    chunks (real-time chunking) whose steps are limited in order from the position measured at the
+    chunk's observation. Counters: ``holds``, ``clamped`` (ticks where a limit changed the action).
+
+    Under real-time chunking the arm runs the previous chunk's actions while the next is sampled and then
+    switches to the new chunk ``d`` steps in: each chunk moves within ``max_speed`` from the arm's
+    measured position, and RTC's guidance keeps the switch close, but the step across the switch is not
+    limited here, since the engine, not the pipeline, decides when it comes. For a per-command bound at
+    execution set the follower's own ``--robot.max_relative_target``.
 
     ``max_delta`` (per tick) is what checkpoints saved before ``max_speed`` hold: given alone it means
     ``max_speed = max_delta * fps``.
@@ -394,7 +400,13 @@ class AttentionDP3ActionSafetyStep(PolicyActionProcessorStep):
                 "Retune them for this policy with attention-dp3-safety --checkpoint <pretrained_model>."
             )
         if action.ndim == 3:
-            # A whole chunk (B, T, A), e.g. postprocessed at once: the steps are sent in order.
+            # A whole chunk (B, T, A): LeRobot's RTC engine postprocesses each chunk at once and replaces
+            # its queue with it, so most of the previous chunk was never sent. The chunk's first step is
+            # the tick of the observation it was sampled from: it starts from the position the guard
+            # measured then, and its steps are limited in order (time is not a batch axis).
+            measured = self.shared.measured
+            if measured is not None and measured.shape == action.shape[::2]:
+                self._last = None
             return torch.stack([self.action(action[:, t]) for t in range(action.shape[1])], dim=1)
         if action.ndim != 2:
             raise ValueError(

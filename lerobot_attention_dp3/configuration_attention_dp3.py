@@ -17,6 +17,7 @@ import draccus
 from huggingface_hub.constants import CONFIG_NAME
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
+from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from .augmentation import FieldAugmentation
@@ -218,6 +219,10 @@ class AttentionDP3Config(PreTrainedConfig):
     # `lerobot-rollout --use_torch_compile=true` sets it. Needs a C++ compiler; without one it warns and
     # runs eagerly.
     compile_model: bool = False
+    # Real-time chunking (`lerobot-rollout --inference.type=rtc` sets it from --inference.rtc.*): how the
+    # sampler keeps the actions already committed to the arm (see AttentionDP3Policy.predict_action_chunk).
+    # None: LeRobot's RTCConfig defaults when the engine calls without setting it.
+    rtc_config: RTCConfig | None = None
 
     # Training augmentations of the cloud and its fields, for a real arm's perception (see
     # lerobot_attention_dp3.augmentation): --policy.augmentation.mask_dropout_p=0.2, ...,

@@ -20,6 +20,7 @@ The U-Net is conditioned on ``c = [z_pc, z_state, z_attn]`` for each of the ``n_
 from __future__ import annotations
 
 import copy
+import logging
 from collections import deque
 from pathlib import Path
 
@@ -29,12 +30,15 @@ from diffusers.training_utils import EMAModel
 from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalUnet1d
 from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.rtc.configuration_rtc import RTCConfig
+from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_STATE
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
 from .augmentation import augment_batch
+from .chunk_schedule import chunk_schedule
 from .configuration_attention_dp3 import (
     FIELD_CHANNELS,
     OBS_ATTENTION_FIELDS,
@@ -46,6 +50,8 @@ from .inference import InferenceUnets
 from .perception.calibration import CameraCalibration
 from .point_cloud_cache import attach_point_cloud_cache
 from .processor_attention_dp3 import AttentionDP3ObservationProcessorStep, observation_step_config
+
+logger = logging.getLogger(__name__)
 
 # The live (trained) weights of a checkpoint kept with an EMA, next to model.safetensors (the EMA weights).
 LIVE_WEIGHTS_FILE = "live_model.safetensors"
@@ -210,6 +216,35 @@ class GatedFieldPooling(nn.Module):
         return chosen * fields.transpose(1, 2).take_along_dim(winner, dim=2)
 
 
+def rtc_guidance_strength(alpha_bar: float, max_guidance_weight: float) -> float:
+    """The share of the way, in [0, 1], that one DDIM step moves its x0 prediction toward the actions
+    already committed to the arm (real-time chunking, Black et al. 2025, in x0 form).
+
+    RTC guides a flow policy's velocity with ``v' = v - w (dx1/dx)^T [W (Y - x1)]``, where ``x1`` is the
+    clean-action estimate, ``Y`` the committed prefix, ``W`` the prefix weights, and
+    ``w = min(max_guidance_weight, ((1 - tau)^2 + tau^2) / (tau (1 - tau)))`` at flow time ``tau``
+    (1 = clean). A flow step of the remaining time ``1 - tau`` thereby moves ``x1`` by
+    ``(1 - tau) w (dx1/dx)^T W (Y - x1)``. A DDIM step from ``x_t = sqrt(a) x0 + sqrt(1 - a) eps`` is
+    that flow step after the change of scale ``tau = sqrt(a) / (sqrt(a) + sqrt(1 - a))`` (equal
+    signal-to-noise ratio), with ``x0`` in the place of ``x1``. We take the denoiser's Jacobian as the
+    identity, which holds at low noise and saves a backward pass through the U-Net on every step (it
+    would double the chunk time on a CPU), and cap the move at 1 so that at high noise, where the
+    identity overstates how much ``x0`` follows ``x_t``, the prediction reaches the prefix and never
+    overshoots it: ``x0' = x0 + min(1, (1 - tau) w) W (Y - x0)``. This returns ``min(1, (1 - tau) w)``.
+    The later, less noisy steps pull less (0.1 at the last of DP3's 10 steps with the default
+    ``max_guidance_weight=10``), so the model smooths the junction between prefix and new actions.
+
+    ``alpha_bar``: the scheduler's cumulative product of ``1 - beta`` at the step, in (0, 1].
+    """
+    signal, noise = alpha_bar**0.5, max(1.0 - alpha_bar, 0.0) ** 0.5
+    tau = signal / (signal + noise)
+    if 0.0 < tau < 1.0:
+        weight = min(max_guidance_weight, ((1 - tau) ** 2 + tau**2) / (tau * (1 - tau)))
+    else:
+        weight = max_guidance_weight
+    return min(1.0, (1 - tau) * weight)
+
+
 class AttentionDP3Model(nn.Module):
     """Observation encoders + conditional U-Net + DDIM: the whole denoising model.
 
@@ -304,12 +339,24 @@ class AttentionDP3Model(nn.Module):
         return [int(t) for t in self._sampling_scheduler().timesteps]
 
     def conditional_sample(
-        self, batch_size: int, global_cond: Tensor, noise: Tensor | None = None, unet: nn.Module | None = None
+        self,
+        batch_size: int,
+        global_cond: Tensor,
+        noise: Tensor | None = None,
+        unet: nn.Module | None = None,
+        prefix: Tensor | None = None,
+        prefix_weights: Tensor | None = None,
+        max_guidance_weight: float = 10.0,
     ) -> Tensor:
         """DDIM sampling of a normalised action trajectory ``(B, horizon, A)``, in ``unet``'s dtype.
 
         ``unet`` defaults to ``self.unet``; the policy passes its inference copy (see
         :mod:`lerobot_attention_dp3.inference`), called as the U-Net is.
+
+        With ``prefix`` ``(B, horizon, A)`` (normalised actions) and ``prefix_weights`` ``(horizon,)`` in
+        [0, 1], every step pulls its x0 prediction toward ``prefix`` where the weight is positive:
+        real-time chunking's guidance in x0 form (:func:`rtc_guidance_strength`). Without them the
+        sampling is exactly the unguided one.
         """
         unet = self.unet if unet is None else unet
         global_cond = global_cond.to(next(unet.parameters()).dtype)
@@ -323,18 +370,44 @@ class AttentionDP3Model(nn.Module):
         for t in scheduler.timesteps:
             timestep = torch.full((batch_size,), int(t), dtype=torch.long, device=sample.device)
             model_output = unet(sample, timestep, global_cond=global_cond)
+            if prefix is not None:
+                alpha_bar = float(scheduler.alphas_cumprod[int(t)])
+                pull = rtc_guidance_strength(alpha_bar, max_guidance_weight) * prefix_weights
+                model_output = self._pull_x0(model_output, sample, alpha_bar, prefix, pull)
             sample = scheduler.step(model_output, t, sample).prev_sample
         return sample
 
+    def _pull_x0(self, model_output: Tensor, sample: Tensor, alpha_bar: float, prefix: Tensor,
+                 pull: Tensor) -> Tensor:
+        """The model output whose x0 prediction moved by ``pull`` ``(horizon,)`` of the way to ``prefix``.
+
+        ``x0' = x0 + pull * (prefix - x0)``; for an epsilon model the same x0 change as an epsilon
+        (``x_t = sqrt(a) x0 + sqrt(1 - a) eps`` held fixed)."""
+        pull = pull.to(device=model_output.device, dtype=model_output.dtype)[None, :, None]
+        prefix = prefix.to(device=model_output.device, dtype=model_output.dtype)
+        if self.config.prediction_type == "sample":
+            return model_output + pull * (prefix - model_output)
+        x0 = (sample - (1 - alpha_bar) ** 0.5 * model_output) / alpha_bar**0.5
+        return model_output - (alpha_bar / (1 - alpha_bar)) ** 0.5 * pull * (prefix - x0)
+
     def generate_actions(
-        self, batch: dict[str, Tensor], noise: Tensor | None = None, unet: nn.Module | None = None
+        self,
+        batch: dict[str, Tensor],
+        noise: Tensor | None = None,
+        unet: nn.Module | None = None,
+        n_actions: int | None = None,
+        **guidance,
     ) -> Tensor:
-        """The executed part of a sampled chunk: ``(B, n_action_steps, A)`` float32, from index
-        ``n_obs_steps - 1``; sampled with ``unet`` (see :meth:`conditional_sample`)."""
+        """The executed part of a sampled chunk: ``(B, n_actions, A)`` float32 (``n_action_steps`` by
+        default), from index ``n_obs_steps - 1``; sampled with ``unet`` and ``guidance`` (``prefix``,
+        ``prefix_weights``, ``max_guidance_weight``; see :meth:`conditional_sample`)."""
         global_cond = self._prepare_global_conditioning(batch)
-        trajectory = self.conditional_sample(global_cond.shape[0], global_cond, noise=noise, unet=unet)
+        trajectory = self.conditional_sample(
+            global_cond.shape[0], global_cond, noise=noise, unet=unet, **guidance
+        )
         start = self.config.n_obs_steps - 1
-        return trajectory[:, start : start + self.config.n_action_steps].float()
+        n_actions = self.config.n_action_steps if n_actions is None else n_actions
+        return trajectory[:, start : start + n_actions].float()
 
     def compute_loss(self, batch: dict[str, Tensor]) -> Tensor:
         """DP3's objective: MSE of the x0 (or epsilon) prediction over the whole horizon.
@@ -438,6 +511,8 @@ class AttentionDP3Policy(PreTrainedPolicy):
         """Clear the observation and action queues (call at every episode start)."""
         self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self._observation_keys}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
+        self._warned_rtc_frames = False
+        chunk_schedule(self.config.camera).reset()
 
     def _inference_model(self) -> AttentionDP3Model:
         return self.ema_model if self.ema_model is not None else self.model
@@ -449,29 +524,110 @@ class AttentionDP3Policy(PreTrainedPolicy):
             model.unet, model.sampling_timesteps(), batch_size, model.global_cond_dim
         )
 
+    @classmethod
+    def supports_rtc(cls) -> bool:
+        """LeRobot's real-time chunking engine (``lerobot-rollout --inference.type=rtc``) may drive this
+        policy through :meth:`predict_action_chunk`."""
+        return True
+
     # `lerobot-rollout --use_torch_compile=true` sets `compile_model` and also wraps this method in
     # torch.compile. The compile that pays is the frozen U-Net's (see `_compile_for_inference`); tracing
     # this method would only add graph breaks (the finiteness checks, the weight-keyed copy) and a second,
     # longer compile, so the wrapper runs it as it is.
     @torch.compiler.disable
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+    def predict_action_chunk(
+        self,
+        batch: dict[str, Tensor],
+        noise: Tensor | None = None,
+        inference_delay: int | None = None,
+        prev_chunk_left_over: Tensor | None = None,
+    ) -> Tensor:
         """``(B, n_action_steps, A)`` normalised actions from stacked observations ``(B, n_obs_steps, ...)``.
 
         Online (queues filled by ``select_action``) the queues are stacked; offline (a direct call with a
         preprocessed batch) a key without the time axis is repeated over ``n_obs_steps`` frames.
+
+        Real-time chunking (LeRobot's RTC engine passes ``inference_delay``): the engine preprocesses
+        only the latest observation and replaces its action queue with each new chunk, so the batch is
+        used as it is (offline), and the chunk is the whole rest of the trajectory,
+        ``(B, horizon - n_obs_steps + 1, A)``, its first action at the observation's tick.
+        ``prev_chunk_left_over`` ``(T, A)`` or ``(B, T, A)`` (normalised) are the previous chunk's actions
+        not yet executed at that tick, which the arm goes on executing while this chunk is sampled: the
+        sampler keeps the new chunk's first ``inference_delay`` actions on them and blends toward them
+        up to ``rtc_config.execution_horizon`` with its ``prefix_attention_schedule``
+        (:func:`rtc_guidance_strength`). Trailing all-zero rows are the engine's padding and are not
+        followed. Without a leftover the sampling is the unguided one.
         """
-        if any(len(self._queues[k]) for k in self._observation_keys):
+        rtc = inference_delay is not None or prev_chunk_left_over is not None
+        if not rtc and any(len(self._queues[k]) for k in self._observation_keys):
             batch = {k: torch.stack(list(self._queues[k]), dim=1) for k in self._observation_keys}
         else:
             batch = {k: self._with_time_axis(k, batch[k]) for k in self._observation_keys}
         _check_finite(batch, self._observation_keys)
         model = self._inference_model()
-        unet = self._unet_for_inference(model, batch[OBS_STATE].shape[0])
-        actions = model.generate_actions(batch, noise=noise, unet=unet)
+        batch_size = batch[OBS_STATE].shape[0]
+        unet = self._unet_for_inference(model, batch_size)
+        if rtc:
+            if self.config.n_obs_steps > 1 and not self._warned_rtc_frames:
+                logger.warning(
+                    "Real-time chunking gives the policy one observation per chunk, so its %d observation "
+                    "frames are copies of the latest one (they were consecutive control ticks in "
+                    "training). A checkpoint trained with --policy.n_obs_steps=1 has no such gap.",
+                    self.config.n_obs_steps,
+                )
+                self._warned_rtc_frames = True
+            chunk = self.config.horizon - self.config.n_obs_steps + 1
+            guidance = self._rtc_guidance(prev_chunk_left_over, inference_delay or 0, batch_size, chunk)
+            actions = model.generate_actions(batch, noise=noise, unet=unet, n_actions=chunk, **guidance)
+            schedule = chunk_schedule(self.config.camera)
+            schedule.next_read, schedule.ticks_per_call = True, max(1, inference_delay or 0)
+        else:
+            actions = model.generate_actions(batch, noise=noise, unet=unet)
         if not torch.isfinite(actions).all():
             raise FloatingPointError("The policy produced a non-finite action; refusing to return it.")
         return actions
+
+    def _rtc_guidance(self, left_over: Tensor | None, delay: int, batch_size: int, chunk: int) -> dict:
+        """``conditional_sample``'s guidance arguments from the RTC engine's leftover actions, or none.
+
+        ``left_over`` ``(T, A)`` or ``(B, T, A)`` -> ``prefix`` ``(B, horizon, A)`` and ``prefix_weights``
+        ``(horizon,)``, zero outside the chunk's first ``min(T', execution_horizon)`` steps, where ``T'``
+        leaves out the trailing all-zero rows the engine pads with.
+        """
+        if left_over is None:
+            return {}
+        action_dim = self.config.action_feature.shape[0]
+        left_over = torch.as_tensor(left_over)
+        if left_over.ndim == 2:
+            left_over = left_over.unsqueeze(0).expand(batch_size, -1, -1)
+        if left_over.ndim != 3 or left_over.shape[0] != batch_size or left_over.shape[-1] != action_dim:
+            raise ValueError(
+                f"prev_chunk_left_over has shape {tuple(left_over.shape)}; real-time chunking needs the "
+                f"previous chunk's unexecuted normalised actions as (T, {action_dim}) or "
+                f"({batch_size}, T, {action_dim})."
+            )
+        if not torch.isfinite(left_over).all():
+            raise ValueError("prev_chunk_left_over holds non-finite actions; restart the rollout's queue.")
+        if delay < 0:
+            raise ValueError(f"inference_delay={delay}: give the control ticks the inference takes (>= 0).")
+        real = left_over.abs().amax(dim=(0, 2)) > 0  # (T,) rows that are not padding
+        steps = min(int(real.nonzero().max()) + 1 if bool(real.any()) else 0, chunk)
+        if steps == 0:
+            return {}
+        rtc_config = self.config.rtc_config or RTCConfig()
+        horizon = min(rtc_config.execution_horizon, steps)
+        weights = RTCProcessor(rtc_config).get_prefix_weights(min(delay, steps), horizon, chunk)
+        start = self.config.n_obs_steps - 1
+        prefix_weights = torch.zeros(self.config.horizon)
+        prefix_weights[start : start + chunk] = weights
+        prefix = torch.zeros(batch_size, self.config.horizon, action_dim, device=left_over.device)
+        prefix[:, start : start + steps] = left_over[:, :steps].float()
+        return {
+            "prefix": prefix,
+            "prefix_weights": prefix_weights,
+            "max_guidance_weight": rtc_config.max_guidance_weight,
+        }
 
     def _with_time_axis(self, key: str, value: Tensor) -> Tensor:
         frame_ndim = 1 if key == OBS_STATE else 2
@@ -493,7 +649,11 @@ class AttentionDP3Policy(PreTrainedPolicy):
         self._queues = populate_queues(self._queues, batch)
         if len(self._queues[ACTION]) == 0:
             self._queues[ACTION].extend(self.predict_action_chunk(batch, noise=noise).transpose(0, 1))
-        return self._queues[ACTION].popleft()
+        action = self._queues[ACTION].popleft()
+        # The next tick's observation is read if the chunk after this one starts within n_obs_steps ticks.
+        schedule = chunk_schedule(self.config.camera)
+        schedule.next_read, schedule.ticks_per_call = len(self._queues[ACTION]) < self.config.n_obs_steps, 1
+        return action
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict | None]:
         _check_finite(batch, [*self._observation_keys, ACTION])

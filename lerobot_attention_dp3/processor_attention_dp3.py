@@ -32,6 +32,7 @@ from lerobot.processor import (
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 from torch import Tensor
 
+from .chunk_schedule import ChunkSchedule, chunk_schedule
 from .configuration_attention_dp3 import (
     MASK_SOURCES,
     OBS_ATTENTION_FIELDS,
@@ -370,7 +371,7 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
             self._last = (observation[OBS_POINT_CLOUD], observation.get(OBS_ATTENTION_FIELDS))
             self._track_fault(channel)
             self.cloud_fault.publish()
-            self._tick += 1
+            self._tick += chunk_schedule(self.camera).ticks_per_call
         return observation
 
     def _frames(
@@ -521,6 +522,7 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         self._tick = 0
         self._empty_reason: str | None = None
         self.cloud_fault.recover(0)
+        chunk_schedule(self.camera).reset()
 
 
 @dataclass
@@ -536,7 +538,10 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
 
     At rollout the policy consumes observations only on the tick it samples a chunk and the
     ``n_obs_steps - 1`` ticks before, so segmentation runs on those ticks only (twice per chunk with
-    DP3's settings) and other ticks reuse the last mask.
+    DP3's settings) and other ticks reuse the last mask. The policy says which ticks those are
+    (:mod:`lerobot_attention_dp3.chunk_schedule`), so the cadence follows the rollout's
+    ``--policy.n_action_steps`` and real-time chunking (every call segments); before the policy's first
+    call the saved ``n_obs_steps`` and ``n_action_steps`` stand in.
 
     Faults at rollout (:mod:`lerobot_attention_dp3.robot.faults`): when the segmenter finds no target in
     an image (counted in ``failures``) or raises (``errors``), the last good mask stands in for up to
@@ -612,6 +617,7 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
         self._mask: Tensor | None = None
         self._good: Tensor | None = None
         self.mask_fault.recover(0)
+        chunk_schedule(self.camera).reset()  # a new episode: the policy speaks again after its first call
 
     def _prompts(self, count: int) -> list[str]:
         if self.mask_source != "grounded_sam2":
@@ -640,20 +646,28 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
                 f"mask_source={self.mask_source!r} segments '{self.rgb_key}', which the observation lacks."
             )
         frames = torch.as_tensor(observation[source])
+        schedule = chunk_schedule(self.camera)
         if training:
             self._mask = self._segment(frames)
         elif (
             self._mask is None
-            or observation_is_consumed(self._tick, self.n_obs_steps, self.n_action_steps)
+            or self._policy_reads(schedule)
             or self.mask_fault.failing  # every tick until it recovers
             or self._mask.shape[0] != frames.shape[0]
         ):
             self._mask = self._segment_at_rollout(frames)
         if not training:
             self.mask_fault.publish()
-            self._tick += 1
+            self._tick += schedule.ticks_per_call
         observation[self.mask_key] = self._mask
         return observation
+
+    def _policy_reads(self, schedule: ChunkSchedule) -> bool:
+        """Whether the policy reads this tick's observation: what it said after its last call, else (no
+        call yet) the cadence of the saved ``n_obs_steps`` and ``n_action_steps``."""
+        if schedule.next_read is not None:
+            return schedule.next_read
+        return observation_is_consumed(self._tick, self.n_obs_steps, self.n_action_steps)
 
     def _segment(self, frames: Tensor) -> Tensor:
         """(..., 3, H, W) RGB -> (..., 1, H, W) bool masks (raises :class:`SegmentationError`); with

@@ -256,6 +256,37 @@ def test_segmentation_runs_only_on_the_ticks_the_policy_consumes(frame):
     assert len(calls) == 6
 
 
+def test_segmentation_follows_the_policys_cadence_not_the_saved_one(frame):
+    """A rollout with --policy.n_action_steps=4 on a checkpoint saved with 8: the policy says which ticks it
+    reads, so the step segments those (chunks at 0, 4, 8, 12 from ticks (0, 0), (3, 4), (7, 8), (11, 12)).
+    Under real-time chunking every call is read, and its ticks advance by the inference delay."""
+    from lerobot_attention_dp3 import AttentionDP3Policy
+    from tests.test_modeling import batch, config
+
+    step = segmentation_step(mask_source="none", n_obs_steps=2, n_action_steps=8)
+    policy = AttentionDP3Policy(config(n_obs_steps=2, n_action_steps=4))
+    policy.eval()
+    calls = []
+    original = step._segmenter.segment
+    step._segmenter.segment = lambda *a, **k: calls.append(1) or original(*a, **k)
+    frames = {k: v[:, 0] for k, v in batch(b=1, t=1).items() if k != "action"}
+    ticks = []
+    for tick in range(13):
+        before = len(calls)
+        run(step, rgb_obs(frame))
+        policy.select_action(frames)
+        if len(calls) > before:
+            ticks.append(tick)
+    assert ticks == [0, 3, 4, 7, 8, 11, 12]
+    step.reset()
+    policy.reset()
+    for _ in range(3):
+        run(step, rgb_obs(frame))
+        policy.predict_action_chunk(frames, inference_delay=3, prev_chunk_left_over=None)
+    assert len(calls) == 7 + 3
+    assert step._tick == 1 + 3 + 3  # the first call came before the policy said anything
+
+
 def test_none_mask_source_gives_all_background_fields(calib, frame):
     masks = run(
         segmentation_step(mask_source="none"), {**rgb_obs(frame), **{DEPTH: rollout_obs(frame)[DEPTH]}}

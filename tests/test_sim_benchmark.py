@@ -13,6 +13,7 @@ from lerobot_attention_dp3.sim.benchmark import (
     paper_claims,
     wilson_interval,
 )
+from lerobot_attention_dp3.sim.delayed import DelayedArmPolicy
 from lerobot_attention_dp3.sim.evaluate import SimulatedArmPolicy, evaluate
 from lerobot_attention_dp3.sim.outcomes import OUTCOMES
 from lerobot_attention_dp3.sim.scene import RGBDCameraConfig
@@ -136,6 +137,17 @@ def test_miniature_benchmark_writes_json_table_and_plot(tmp_path):
     segmentation = next(step for step in arm.preprocessor.steps if hasattr(step, "mask_fault"))
     assert (segmentation.mask_fault.held, segmentation.mask_fault.reused) == (6, 0)
     assert next(step for step in arm.postprocessor.steps if hasattr(step, "holds")).holds == 6
+    # A world that does not wait, chunks taking 2 ticks: the sync engine idles 2 ticks before each chunk of
+    # 4 (ticks 0-1 and 6-7 of 12); real-time chunking only until its first chunk lands (ticks 0-1).
+    checkpoint = out / "train" / "attention_dp3" / "checkpoints" / "last" / "pretrained_model"
+    for execution, idle in (("sync", 4), ("rtc", 2)):
+        delayed = DelayedArmPolicy(checkpoint, execution=execution, inference_delay=2, n_action_steps=4,
+                                   queue_threshold=12)
+        evaluate(delayed, levels=[0], episodes_per_level=1, camera=RGBDCameraConfig(width=160, height=120),
+                 max_episode_steps=12, progress=False)
+        counters = delayed.counters()
+        assert (counters["ticks"], counters["idle_ticks"]) == (12, idle), execution
+        assert 0 <= counters["boundary_jump"] < 360 and 0 <= counters["within_jump"] < 360
     # An output folder recorded with other settings is refused before anything trains on it.
     with pytest.raises(SystemExit, match="holds 2 demonstrations but --episodes is 30"):
         main(["--output", str(out), "--quick"])

@@ -227,8 +227,9 @@ def robot_flags(tmp_path: Path) -> list[str]:
     ]
 
 
-def build_context(checkpoint: Path, tmp_path: Path):
-    """LeRobot's RolloutConfig and build_rollout_context, parsed from lerobot-rollout's own flags."""
+def build_context(checkpoint: Path, tmp_path: Path, extra: tuple[str, ...] = ()):
+    """LeRobot's RolloutConfig and build_rollout_context, parsed from lerobot-rollout's own flags (and
+    ``extra`` ones, e.g. ``--inference.type=rtc``)."""
     from threading import Event
 
     import lerobot.cameras.realsense  # registers the camera and robot config types
@@ -241,7 +242,7 @@ def build_context(checkpoint: Path, tmp_path: Path):
         return cfg
 
     args = [f"--policy.path={checkpoint}", *robot_flags(tmp_path), f"--task={TASK}", "--device=cpu",
-            "--fps=30", "--return_to_initial_position=false"]
+            "--fps=30", "--return_to_initial_position=false", *extra]
     argv, sys.argv = sys.argv, ["lerobot-rollout", *args]
     try:
         return build_rollout_context(parse(), Event())

@@ -140,6 +140,67 @@ def test_actions_reach_the_bus_in_motor_order_within_limits_at_chunk_cadence(
     assert not bus.mock.is_connected
 
 
+def test_rtc_engine_runs_the_pipeline_once_per_chunk_and_limits_each_chunk_along_time(
+    checkpoint, hardware, tmp_path
+):
+    """lerobot-rollout --inference.type=rtc: the engine's thread preprocesses (guard, segmentation, cloud)
+    once per chunk, passes the leftover to the policy and postprocesses whole chunks; every command is
+    within the joint limits, and consecutive commands of one chunk within max_speed / fps."""
+    import time
+
+    import torch
+
+    holder, _ = hardware
+    ctx = build_context(checkpoint, tmp_path, ("--inference.type=rtc", "--inference.rtc.execution_horizon=8",
+                                               "--inference.queue_threshold=10"))
+    ticks = Ticks(ctx)
+    engine = ticks.strategy._engine
+    assert type(engine).__name__ == "RTCInferenceEngine"
+    calls = []
+    policy = ctx.policy.policy
+    counted = policy.predict_action_chunk
+
+    def spy(batch, **kwargs):
+        calls.append(kwargs)
+        return counted(batch, **kwargs)
+
+    policy.predict_action_chunk = spy
+    chunks = []
+    queue = engine.action_queue
+    merge = queue.merge
+
+    def record(original, processed, delay, index=None):
+        chunks.append(processed.clone())
+        return merge(original, processed, delay, index)
+
+    queue.merge = record
+    segmentation = next(s for s in ctx.policy.preprocessor.steps if hasattr(s, "mask_fault"))
+    segmented = []
+    segment = segmentation._segment_at_rollout
+    segmentation._segment_at_rollout = lambda frames: segmented.append(1) or segment(frames)
+    engine.resume()
+    deadline = time.monotonic() + 120
+    while len(chunks) < 4 and time.monotonic() < deadline and not engine.failed:
+        ticks.run(1)
+        time.sleep(1 / 30)
+    engine.pause()
+    ticks.teardown()
+    assert not engine.failed and len(chunks) >= 4
+    assert calls[0] == {"inference_delay": 0, "prev_chunk_left_over": None}
+    assert all(isinstance(c["prev_chunk_left_over"], torch.Tensor) for c in calls[1:len(chunks)])
+    assert all(c["prev_chunk_left_over"].shape == (8, 6) for c in calls[1:len(chunks)])
+    assert len(segmented) >= len(chunks)  # every chunk's observation was segmented
+    assert all(chunk.shape == (16 - 2 + 1, 6) for chunk in chunks)  # the rest of the horizon
+    limits = safety_limits(checkpoint)
+    for chunk in chunks:
+        values = chunk.numpy()
+        assert np.isfinite(values).all()
+        assert (values >= limits["joint_min"] - 1e-6).all() and (values <= limits["joint_max"] + 1e-6).all()
+        assert (np.abs(np.diff(values, axis=0)) <= limits["max_step"] + 1e-5).all()
+    goals = np.array([as_array(g) for g in holder["bus"].goals()])
+    assert len(goals) > 0 and np.isfinite(goals).all()
+
+
 @pytest.mark.parametrize("fault", ["nan_state", "blank_depth", "frozen_depth", "frozen_rgb"])
 def test_bad_frames_hold_the_arm(fault, checkpoint, hardware, tmp_path, monkeypatch):
     holder, frames = hardware
@@ -299,6 +360,37 @@ def test_rollout_command_runs_the_arm_and_releases_torque(entry, checkpoint, har
     assert_safe(goals[:policy_ticks], safety_limits(checkpoint), bus.start)
     np.testing.assert_allclose(as_array(goals[-1]), bus.start, atol=1e-6)
     bus.mock.disconnect.assert_called_once_with(True)
+
+
+def test_our_rollout_command_offers_the_rtc_engine(checkpoint, hardware, tmp_path, monkeypatch):
+    """attention-dp3-rollout --inference.type=rtc: LeRobot's RTC engine behind our holding wrappers; the
+    arm moves on chunks sampled with RTC's arguments, within the joint limits, and returns to start."""
+    from lerobot_attention_dp3 import AttentionDP3Policy
+    from lerobot_attention_dp3.robot import rollout as attention_rollout
+
+    holder, _ = hardware
+    calls = []
+    original = AttentionDP3Policy.predict_action_chunk
+
+    def counted(self, *args, **kwargs):
+        calls.append(sorted(kwargs))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(AttentionDP3Policy, "predict_action_chunk", counted)
+    args = [f"--policy.path={checkpoint}", *robot_flags(tmp_path), f"--task={TASK}", "--device=cpu",
+            "--strategy.type=base", "--fps=10", "--duration=3", "--return_to_initial_position=true",
+            "--inference.type=rtc", "--inference.rtc.execution_horizon=8", "--inference.queue_threshold=10"]
+    monkeypatch.setattr(sys, "argv", ["attention-dp3-rollout", *args])
+    attention_rollout.rollout()
+    goals = holder["bus"].goals()
+    policy_ticks = len(goals) - 150  # the return to the start pose: 150 steps
+    assert policy_ticks >= 5 and len(calls) >= 2, (policy_ticks, len(calls))
+    assert all(kwargs == ["inference_delay", "prev_chunk_left_over"] for kwargs in calls)
+    limits = safety_limits(checkpoint)
+    values = np.array([as_array(g) for g in goals[:policy_ticks]])
+    assert np.isfinite(values).all()
+    assert (values >= limits["joint_min"] - 1e-6).all() and (values <= limits["joint_max"] + 1e-6).all()
+    np.testing.assert_allclose(as_array(goals[-1]), holder["bus"].start, atol=1e-6)
 
 
 def test_soak_miniature_holds_every_fault_within_its_bound_and_recovers(checkpoint, tmp_path):

@@ -22,6 +22,7 @@ from __future__ import annotations
 import copy
 import logging
 from collections import deque
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import torch
@@ -48,6 +49,7 @@ from .configuration_attention_dp3 import (
 )
 from .inference import InferenceUnets
 from .perception.calibration import CameraCalibration
+from .perception.segmentation import DEFAULT_DETECTOR, DEFAULT_SAM
 from .point_cloud_cache import attach_point_cloud_cache
 from .processor_attention_dp3 import AttentionDP3ObservationProcessorStep, observation_step_config
 
@@ -800,7 +802,9 @@ class AttentionDP3Policy(PreTrainedPolicy):
         lines = [
             "## Running this policy",
             "",
-            f"Install the plugin (`pip install lerobot_policy_attention_dp3`); this is a `{c.type}` policy.",
+            f"This is a `{c.type}` policy of the LeRobot plugin `lerobot_policy_attention_dp3` "
+            f"{_plugin_version()}, which is not on PyPI: install it from a clone of its repository "
+            "(`pip install -e '.[seg,robot]'`), then `lerobot-rollout --policy.path=<this repo>` finds it.",
             "",
             f"- RGB-D camera `{c.camera}`: `{c.depth_key}` (uint16 raw depth, "
             f"{depth.get('width')}x{depth.get('height')} at calibration time, unit {depth.get('unit_m')} m)"
@@ -821,6 +825,19 @@ class AttentionDP3Policy(PreTrainedPolicy):
                 + (f" (trained on: {', '.join(repr(t) for t in tasks)})" if tasks else "")
                 + f"; fields {c.fields}, {c.fusion} fusion, {c.field_encoder} field encoder"
             )
+            if c.mask_source == "observation":
+                lines.append(
+                    "- The masks come with the observation (the training masks were annotated): on an arm, "
+                    "configure a copy with an online segmenter first, `attention-dp3-configure --checkpoint "
+                    "<this repo> --output <folder> --mask-source grounded_sam2` (`--push-to-hub <repo>` "
+                    "uploads it); without one the rollout stops on its first tick, before the arm moves"
+                )
+            if c.mask_source == "grounded_sam2" or c.mask_source == "observation":
+                lines.append(
+                    f"- Grounded SAM 2 loads its weights from the Hub cache: download them once with "
+                    f"`hf download {DEFAULT_DETECTOR}` and `hf download {DEFAULT_SAM}` (or the models named "
+                    "in `segmenter`)"
+                )
             provenance = c.mask_provenance or {}
             if provenance.get("segmenter"):
                 options = ", ".join(f"{k}={v}" for k, v in provenance["segmenter"].items() if k != "kind")
@@ -831,6 +848,14 @@ class AttentionDP3Policy(PreTrainedPolicy):
                     + "; `attention-dp3-configure --mask-source ...` defaults to the same at rollout"
                 )
         return "\n".join(lines) + "\n"
+
+
+def _plugin_version() -> str:
+    """The installed distribution's version (for the model card)."""
+    try:
+        return version("lerobot_policy_attention_dp3")
+    except PackageNotFoundError:
+        return "(not installed)"
 
 
 class DP3Policy(AttentionDP3Policy):

@@ -347,10 +347,18 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
             self._check_rollout_depth_unit(depth, unit_m)
         masks = None
         if self.use_mask:
-            if self.mask_key not in observation:
+            if self.mask_key not in observation and training:
                 raise KeyError(
                     f"The observation has no '{self.mask_key}'. Annotate the dataset with masks "
                     "(attention-dp3-annotate) or choose a segmenter, or train policy type dp3."
+                )
+            if self.mask_key not in observation:
+                raise KeyError(
+                    f"The robot's observation has no '{self.mask_key}': this checkpoint takes its masks "
+                    "with the observation (trained on annotated masks), and no action was computed. "
+                    "Configure it for the arm with an online segmenter first: attention-dp3-configure "
+                    "--checkpoint <folder or Hub repo id> --output <folder> --mask-source grounded_sam2 "
+                    "(or hsv), then run the configured copy."
                 )
             raw_mask = torch.as_tensor(observation[self.mask_key], device=depth.device)
             masks = self._check_mask(raw_mask)

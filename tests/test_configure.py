@@ -124,3 +124,45 @@ def test_a_workspace_changed_after_training_is_refused_at_load(tmp_path):
     path.write_text(json.dumps(saved))
     with pytest.raises(CheckpointMismatchError, match=r"workspace_min .* trained in"):
         AttentionDP3Policy.from_pretrained(tmp_path / "ckpt")
+
+
+def test_hub_checkpoint_is_configured_from_the_cache_and_pushed(tmp_path, monkeypatch, capsys):
+    """attention-dp3-configure --checkpoint <repo id>: read from the Hub cache (offline here), configured into
+    --output (the cache is left alone), uploaded with --push-to-hub; a repo id without --output, or one
+    the cache lacks, is a one-line error."""
+    import shutil
+
+    from huggingface_hub import HfApi, constants
+
+    from lerobot_attention_dp3.robot.configure import main
+
+    cfg = config()
+    AttentionDP3Policy(cfg).save_pretrained(tmp_path / "trained")
+    pre, _ = make_attention_dp3_pre_post_processors(cfg)
+    pre.save_pretrained(tmp_path / "trained")
+    commit = "a" * 40
+    repo = tmp_path / "hub" / "models--user--arm_policy"
+    shutil.copytree(tmp_path / "trained", repo / "snapshots" / commit)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(commit)
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+    pushed = {}
+    monkeypatch.setattr(HfApi, "create_repo", lambda self, repo_id, **kw: pushed.update(created=repo_id))
+    monkeypatch.setattr(
+        HfApi, "upload_folder",
+        lambda self, folder_path, repo_id, **kw: pushed.update(folder=folder_path, repo=repo_id) or "commit",
+    )
+    main(["--checkpoint", "user/arm_policy", "--output", str(tmp_path / "arm"), "--mask-source", "hsv",
+          "--segmenter", '{"color": "red"}', "--push-to-hub", "user/arm_policy_hsv"])
+    assert pushed == {"created": "user/arm_policy_hsv", "folder": str(tmp_path / "arm"),
+                      "repo": "user/arm_policy_hsv"}
+    assert load_checkpoint_config(tmp_path / "arm").mask_source == "hsv"
+    assert load_checkpoint_config(repo / "snapshots" / commit).mask_source == "observation"
+    with pytest.raises(SystemExit):
+        main(["--checkpoint", "user/arm_policy", "--mask-source", "hsv"])
+    assert "give --output" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--checkpoint", "user/missing", "--output", str(tmp_path / "x"), "--mask-source", "hsv"])
+    error = capsys.readouterr().err
+    assert error.startswith("error: --checkpoint user/missing is neither a folder nor a Hub model")

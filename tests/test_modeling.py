@@ -583,5 +583,11 @@ def test_model_card_says_what_the_policy_needs(monkeypatch):
     text = str(card)
     assert "observation.images.front_depth" in text and "observation.images.front_mask" in text
     assert "calibration is stored in this checkpoint" in text and "attention-dp3-configure" in text
+    # Not on PyPI: the card says how to install it, how to configure an annotated-mask checkpoint for the
+    # arm, and how to fetch the segmenter's weights before local_files_only needs them.
+    assert "pip install lerobot_policy_attention_dp3" not in text and "pip install -e" in text
+    assert "--mask-source grounded_sam2" in text and "--push-to-hub" in text
+    assert "hf download IDEA-Research/grounding-dino-tiny" in text
+    assert "hf download facebook/sam2.1-hiera-tiny" in text
     dp3_text = DP3Policy(config(DP3Config)).requirements_markdown()
-    assert "_mask" not in dp3_text and "`dp3` policy" in dp3_text
+    assert "_mask" not in dp3_text and "`dp3` policy" in dp3_text and "hf download" not in dp3_text

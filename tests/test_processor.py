@@ -486,3 +486,14 @@ def test_training_masks_changed_by_image_transforms_are_refused(calib, frame):
     jittered = torch.stack([ImageTransforms(config)(mask3[0]) for _ in range(8)])[:, None]
     with pytest.raises(ValueError, match="not binary"):
         run(make_step(calib), {DEPTH: obs[DEPTH].expand(8, -1, -1, -1, -1), MASK: jittered}, action=action)
+
+
+def test_a_rollout_without_the_mask_names_the_configure_command(calib, frame):
+    """A checkpoint trained on annotated masks (mask_source=observation) on an arm that sends none: the
+    first tick stops before any action, naming the command that gives it a segmenter."""
+    obs = rollout_obs(frame)
+    del obs[MASK]
+    with pytest.raises(KeyError, match="attention-dp3-configure --checkpoint <folder or Hub repo id>"):
+        run(make_step(calib), obs)
+    with pytest.raises(KeyError, match="Annotate the dataset"):  # in training the fix is the dataset
+        run(make_step(calib), {DEPTH: obs[DEPTH]}, action=torch.zeros(1, 6))

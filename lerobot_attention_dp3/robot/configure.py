@@ -16,6 +16,10 @@ command changes the config and derives the steps from it again::
 Points are in the robot base frame, so a camera at another pose or resolution sees the same workspace;
 only the calibration must be right for the new camera. In Python the same overrides are
 ``make_pre_post_processors(cfg, pretrained_path=..., preprocessor_overrides={SEGMENTATION_STEP: {...}})``.
+
+A checkpoint on the Hugging Face Hub works the same way: ``--checkpoint <user>/<repo>`` (``--revision``)
+downloads it into the Hub cache and configures a copy at ``--output``; ``--push-to-hub <user>/<repo>``
+uploads the configured copy, so that ``lerobot-rollout --policy.path=<user>/<repo>`` runs it as it is.
 """
 
 from __future__ import annotations
@@ -103,6 +107,39 @@ def rollout_segmenter_defaults(
         logger.warning("Rollout prompt %r differs from the training masks' prompt %r.", prompt,
                        trained_prompt)
     return segmenter, prompt
+
+
+def resolve_checkpoint(checkpoint: str | Path, revision: str | None = None) -> Path:
+    """A local ``pretrained_model`` folder for ``checkpoint``: the folder itself, or a Hub repo id
+    (``user/repo``) downloaded into the Hub cache (served offline from it under ``HF_HUB_OFFLINE=1``)."""
+    path = Path(checkpoint)
+    if path.exists() or str(checkpoint).count("/") != 1 or str(checkpoint).startswith((".", "/", "~")):
+        return path
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
+
+    try:
+        return Path(snapshot_download(str(checkpoint), revision=revision, repo_type="model"))
+    except (LocalEntryNotFoundError, HfHubHTTPError, OSError) as error:
+        raise FileNotFoundError(
+            f"--checkpoint {checkpoint} is neither a folder nor a Hub model this machine can download "
+            f"({type(error).__name__}: {error}). Pass a pretrained_model folder, or check the repo id and "
+            "the network (offline, the Hub cache must already hold it)."
+        ) from error
+
+
+def push_checkpoint(folder: str | Path, repo_id: str, private: bool = False) -> str:
+    """Upload a configured ``pretrained_model`` folder to the Hub model repo ``repo_id`` (created if
+    needed); returns the commit's URL."""
+    from huggingface_hub import HfApi
+
+    api = HfApi()
+    api.create_repo(repo_id, repo_type="model", private=private, exist_ok=True)
+    info = api.upload_folder(
+        folder_path=str(folder), repo_id=repo_id, repo_type="model",
+        commit_message="attention-dp3-configure: configured for the robot",
+    )
+    return str(getattr(info, "commit_url", info))
 
 
 def load_checkpoint_config(checkpoint: str | Path) -> AttentionDP3Config:
@@ -245,18 +282,32 @@ def configure_checkpoint(
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoint", required=True, help="a pretrained_model folder")
-    parser.add_argument("--output", help="write a configured copy here instead of editing in place")
+    parser.add_argument("--checkpoint", required=True, help="a pretrained_model folder or a Hub repo id")
+    parser.add_argument("--revision", help="the Hub revision of --checkpoint (a branch, tag or commit)")
+    parser.add_argument("--output", help="write a configured copy here instead of editing in place "
+                        "(needed for a Hub checkpoint: the Hub cache is not edited)")
+    parser.add_argument("--push-to-hub", metavar="REPO_ID",
+                        help="upload the configured copy to this Hub model repo")
+    parser.add_argument("--private", action="store_true", help="create the --push-to-hub repo as private")
     parser.add_argument("--calibration-file", help="the new camera's calibration JSON")
     parser.add_argument("--mask-source", choices=MASK_SOURCES, help="where masks come from at rollout")
     parser.add_argument("--segmenter", type=json.loads,
                         help='segmenter options as JSON, e.g. \'{"color": "red"}\'')
     parser.add_argument("--prompt", help="text prompt for grounded_sam2 (default: the task string)")
     args = parser.parse_args(argv)
-    target = configure_checkpoint(
-        args.checkpoint, args.output, args.calibration_file, args.mask_source, args.segmenter, args.prompt
-    )
+    try:
+        checkpoint = resolve_checkpoint(args.checkpoint, args.revision)
+        if checkpoint != Path(args.checkpoint) and args.output is None:
+            parser.error(f"--checkpoint {args.checkpoint} is a Hub checkpoint: give --output for the "
+                         "configured copy (the Hub cache is not edited).")
+        target = configure_checkpoint(
+            checkpoint, args.output, args.calibration_file, args.mask_source, args.segmenter, args.prompt
+        )
+    except (FileNotFoundError, FileExistsError, ValueError) as error:
+        parser.exit(2, f"error: {error}\n")
     print(f"configured checkpoint: {target}")
+    if args.push_to_hub:
+        print(f"pushed to {args.push_to_hub}: {push_checkpoint(target, args.push_to_hub, args.private)}")
 
 
 if __name__ == "__main__":

@@ -3,13 +3,17 @@
 ::
 
     python benchmarks/bench_segmentation.py                      # HSV + tiny models, CPU, 640x480
+    python benchmarks/bench_segmentation.py --real-size          # + the real models' size, random weights
     python benchmarks/bench_segmentation.py --device cuda \\
         --detector IDEA-Research/grounding-dino-tiny --sam facebook/sam2.1-hiera-tiny --local-files-only
 
 Prints, per segmenter, the median and 90th percentile of the wall time of ``segment()`` (and of the
 Grounding DINO ``detect()`` part) over ``--calls`` calls after ``--warmup`` calls, in milliseconds per
 call of ``--batch`` images. The tiny models measure the plumbing (pre/post-processing, resizing masks to
-full resolution), not the real models' cost.
+full resolution), not the real models' cost. ``--real-size`` builds grounding-dino-tiny (Swin-T, BERT-base,
+900 queries, images resized to 800 px on the short side) and sam2.1-hiera-tiny (Hiera-T at 1024x1024)
+from their published configurations with random weights: no download, the same compute (the random
+detector may find nothing, so SAM 2 is timed on its own too, prompted with a fixed box).
 """
 
 from __future__ import annotations
@@ -58,6 +62,41 @@ def report(name: str, device: str, images: np.ndarray, fn, calls: int, warmup: i
     )
 
 
+def save_real_size_grounded_sam2(folder: str | Path) -> tuple[Path, Path]:
+    """Grounding DINO tiny and SAM 2.1 hiera-tiny, random weights, saved with processors into ``folder``.
+
+    transformers' default ``GroundingDinoConfig`` is IDEA-Research/grounding-dino-tiny's architecture
+    (Swin-T backbone, BERT-base text encoder, 6+6 layers, 900 queries) and its default ``Sam2Config``
+    is facebook/sam2.1-hiera-tiny's (Hiera blocks 1-2-7-2 from width 96, 1024x1024 input). The BERT
+    tokenizer gets a vocabulary of BERT-base's 30522 entries with the prompt's words in it.
+    """
+    from transformers import (
+        BertTokenizer,
+        GroundingDinoConfig,
+        GroundingDinoForObjectDetection,
+        GroundingDinoImageProcessor,
+        GroundingDinoProcessor,
+        Sam2Config,
+        Sam2ImageProcessor,
+        Sam2Model,
+        Sam2Processor,
+    )
+
+    folder = Path(folder)
+    detector_dir, sam_dir = folder / "grounding_dino_tiny", folder / "sam2.1_hiera_tiny"
+    torch.manual_seed(0)
+    config = GroundingDinoConfig()
+    words = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", "red", "cube", "pick", "up", "the", "."]
+    vocab = words + [f"[unused{i}]" for i in range(config.text_config.vocab_size - len(words))]
+    tokenizer = BertTokenizer(vocab={token: i for i, token in enumerate(vocab)})
+    GroundingDinoForObjectDetection(config).save_pretrained(detector_dir)
+    processor = GroundingDinoProcessor(image_processor=GroundingDinoImageProcessor(), tokenizer=tokenizer)
+    processor.save_pretrained(detector_dir)
+    Sam2Model(Sam2Config()).save_pretrained(sam_dir)
+    Sam2Processor(image_processor=Sam2ImageProcessor()).save_pretrained(sam_dir)
+    return detector_dir, sam_dir
+
+
 def bench_grounded_sam2(name: str, segmenter: GroundedSam2Segmenter, images: np.ndarray, args) -> None:
     prompts = [args.prompt]
     device = str(segmenter.device)
@@ -83,6 +122,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--prompt", default="red cube")
+    parser.add_argument("--real-size", action="store_true",
+                        help="also time grounding-dino-tiny and sam2.1-hiera-tiny built with random weights")
     parser.add_argument("--detector", default=None, help="real Grounding DINO folder or Hub id")
     parser.add_argument("--sam", default=None, help="real SAM 2 folder or Hub id")
     parser.add_argument("--local-files-only", action="store_true")
@@ -107,6 +148,18 @@ def main(argv: list[str] | None = None) -> None:
             str(detector), str(sam), local_files_only=True, device="cpu", box_threshold=0.0
         )
         bench_grounded_sam2("grounded_sam2 (tiny random)", tiny, images, args)
+
+    if args.real_size:
+        with tempfile.TemporaryDirectory() as folder:
+            detector, sam = save_real_size_grounded_sam2(folder)
+            real = GroundedSam2Segmenter(str(detector), str(sam), local_files_only=True, device="cpu",
+                                         box_threshold=0.0)
+            bench_grounded_sam2("grounded_sam2 (real size, random)", real, images, args)
+            height, width = images.shape[1:3]
+            side = width / 8  # the test frames' red square
+            boxes = [np.array([width / 2, height / 2, width / 2 + side, height / 2 + side])] * len(images)
+            report("  SAM 2 only, one box", "cpu", images,
+                   lambda: real.segment_boxes(images, boxes), args.calls, args.warmup)
 
     if args.detector and args.sam:
         real = GroundedSam2Segmenter(

@@ -616,10 +616,16 @@ class GroundedSam2Segmenter(Segmenter):
         masks = np.zeros(frames.shape[:3], dtype=bool)
         detections = self.detect(frames, prompts)
         found = [i for i, detection in enumerate(detections) if detection is not None]
-        if not found:
-            return masks
-        images = list(torch.from_numpy(frames[found]).permute(0, 3, 1, 2))
-        boxes = [[detections[i][0].tolist()] for i in found]
+        if found:
+            masks[found] = self.segment_boxes(frames[found], [detections[i][0] for i in found])
+        return masks
+
+    def segment_boxes(self, frames: np.ndarray, boxes: list[np.ndarray]) -> np.ndarray:
+        """SAM 2 alone: ``(n, H, W, 3)`` uint8 RGB and one xyxy pixel box per image -> ``(n, H, W)`` bool
+        masks (the second half of :meth:`segment`, e.g. prompted with a box from an earlier frame)."""
+        masks = np.zeros(frames.shape[:3], dtype=bool)
+        images = list(torch.from_numpy(frames).permute(0, 3, 1, 2))
+        boxes = [[np.asarray(box, dtype=np.float32).tolist()] for box in boxes]
         inputs = self._sam_processor(
             images=images, input_boxes=boxes, return_tensors="pt", device=self.device
         )
@@ -635,7 +641,7 @@ class GroundedSam2Segmenter(Segmenter):
         full = self._sam_processor.post_process_masks(
             outputs.pred_masks.float(), original_sizes, mask_threshold=self.mask_threshold, binarize=True
         )
-        for i, mask in zip(found, full, strict=True):
+        for i, mask in enumerate(full):
             masks[i] = mask[0, 0].cpu().numpy()
         return masks
 

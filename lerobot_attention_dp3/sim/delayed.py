@@ -32,7 +32,7 @@ from lerobot.policies.rtc import ActionQueue
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
 from lerobot_attention_dp3.chunk_schedule import chunk_schedule
-from lerobot_attention_dp3.sim.evaluate import SimulatedArmPolicy, policy_observation
+from lerobot_attention_dp3.sim.evaluate import SimulatedArmPolicy
 
 EXECUTIONS = ("sync", "rtc")
 
@@ -89,18 +89,8 @@ class DelayedArmPolicy(SimulatedArmPolicy):
         schedule = chunk_schedule(self.policy.config.camera).next_read
         return self._raw is None or bool(schedule) or self._failing()
 
-    def _failing(self) -> bool:
-        return any(
-            getattr(getattr(s, name, None), "failing", False)
-            for s in self.preprocessor.steps for name in ("mask_fault", "cloud_fault")
-        )
-
     def act(self, observation: dict[str, Any] | None) -> np.ndarray:
-        if observation is None:
-            state = policy_observation({"observation.state": self._env.state()}, self.device)
-            observation = {**self._raw, "observation.state": state["observation.state"]}
-        else:
-            self._raw = observation
+        observation = self._tick_observation(observation)
         with torch.inference_mode():
             command = self._rtc_tick(observation) if self.execution == "rtc" else self._sync_tick(observation)
         if command is None:  # nothing to execute yet: the arm holds (its start position at first)

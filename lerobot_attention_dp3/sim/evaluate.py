@@ -199,21 +199,26 @@ class SimulatedArmPolicy(LeRobotPolicy):
         self._calibration = calibration
 
     def needs_observation(self, step: int) -> bool:
-        return (
-            self._raw is None
-            or observation_is_consumed(step, self._n_obs, self._n_act)
-            or any(getattr(s, "mask_fault", None) is not None and s.mask_fault.failing
-                   for s in self.preprocessor.steps)
-            or any(getattr(s, "cloud_fault", None) is not None and s.cloud_fault.failing
-                   for s in self.preprocessor.steps)
+        return self._raw is None or observation_is_consumed(step, self._n_obs, self._n_act) or self._failing()
+
+    def _failing(self) -> bool:
+        """Whether a perception input (mask or point cloud) is failing: then every tick is rendered."""
+        return any(
+            getattr(getattr(s, name, None), "failing", False)
+            for s in self.preprocessor.steps for name in ("mask_fault", "cloud_fault")
         )
 
-    def act(self, observation: dict[str, Any] | None) -> np.ndarray:
+    def _tick_observation(self, observation: dict[str, Any] | None) -> dict[str, Any]:
+        """This tick's observation: the rendered one, or on an unrendered tick the last rendered images
+        with the current joint state."""
         if observation is None:
             state = policy_observation({"observation.state": self._env.state()}, self.device)
-            observation = {**self._raw, "observation.state": state["observation.state"]}
-        else:
-            self._raw = observation
+            return {**self._raw, "observation.state": state["observation.state"]}
+        self._raw = observation
+        return observation
+
+    def act(self, observation: dict[str, Any] | None) -> np.ndarray:
+        observation = self._tick_observation(observation)
         with torch.inference_mode():
             action = self.postprocessor(self.policy.select_action(self.preprocessor(dict(observation))))
         return action.squeeze(0).float().cpu().numpy()

@@ -3,12 +3,12 @@
 Runs one checkpoint through the robot's pipeline on the clutter benchmark (the same evaluation seeds as
 ``attention-dp3-sim-evaluate``) with every chunk taking ``d`` control ticks
 (:mod:`lerobot_attention_dp3.sim.delayed`), for each execution and delay, and prints success, the arm's
-idle share of the ticks, and the largest joint change between consecutive commands at chunk boundaries
-and inside chunks:
+idle share of the ticks, the largest joint change between consecutive commands at chunk boundaries
+and inside chunks, and under RTC how far a new chunk's first ``d`` actions stray from the committed ones:
 
     MUJOCO_GL=egl python benchmarks/bench_rtc_sim.py --checkpoint OUT/checkpoints/last/pretrained_model \\
         [--delays 0 2 4 8] [--executions sync rtc] [--episodes 20] [--levels 0] [--n-action-steps 4] \\
-        [--execution-horizon 10] [--queue-threshold Q] [--out rtc_sim.json]
+        [--execution-horizon 10] [--max-guidance-weight 10] [--queue-threshold Q] [--out rtc_sim.json]
 """
 
 from __future__ import annotations
@@ -37,6 +37,8 @@ def main() -> None:
     parser.add_argument("--levels", type=int, nargs="+", default=[0])
     parser.add_argument("--n-action-steps", type=int, default=4, help="the sync engine's actions per chunk")
     parser.add_argument("--execution-horizon", type=int, default=RTCConfig.execution_horizon)
+    parser.add_argument("--max-guidance-weight", type=float, default=RTCConfig.max_guidance_weight,
+                        help="the RTC engine's --inference.rtc.max_guidance_weight")
     parser.add_argument(
         "--queue-threshold", type=int,
         help="the RTC engine's --inference.queue_threshold (default: chunk - n_action_steps, so RTC re-plans "
@@ -55,7 +57,8 @@ def main() -> None:
             runner = DelayedArmPolicy(
                 args.checkpoint, execution=execution, inference_delay=delay,
                 n_action_steps=args.n_action_steps, queue_threshold=threshold,
-                rtc_config=RTCConfig(execution_horizon=args.execution_horizon),
+                rtc_config=RTCConfig(execution_horizon=args.execution_horizon,
+                                     max_guidance_weight=args.max_guidance_weight),
             )
             start = time.perf_counter()
             result = evaluate(runner, levels=args.levels, episodes_per_level=args.episodes, progress=False)
@@ -70,12 +73,17 @@ def main() -> None:
                 f"{execution:4s} d={delay} ({delay / FPS:.1f} s at {FPS} Hz): success "
                 + ", ".join(f"{k} distractors {v}/{args.episodes}" for k, v in row["successes"].items())
                 + f"; idle {row['idle_share']:.1%} of {row['ticks']} ticks; largest joint jump "
-                f"{row['boundary_jump']:.1f} at chunk boundaries, {row['within_jump']:.1f} within chunks "
-                f"({row['wall_s']:.0f} s)",
+                f"{row['boundary_jump']:.1f} at chunk boundaries, {row['within_jump']:.1f} within chunks"
+                + (f"; prefix error {row['prefix_error']:.3f}" if execution == "rtc" else "")
+                + f" ({row['wall_s']:.0f} s)",
                 flush=True,
             )
-    meta = {"checkpoint": str(args.checkpoint), "machine": platform.processor() or platform.machine(),
-            "date": time.strftime("%Y-%m-%d"), "rows": rows}
+    meta = {
+        "checkpoint": str(args.checkpoint), "max_guidance_weight": args.max_guidance_weight,
+        "execution_horizon": args.execution_horizon, "queue_threshold": threshold,
+        "machine": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d"),
+        "rows": rows,
+    }
     if args.out:
         args.out.write_text(json.dumps(meta, indent=2))
 

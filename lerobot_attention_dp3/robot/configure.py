@@ -33,6 +33,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from huggingface_hub import HfApi, snapshot_download
+from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 from lerobot.configs import PolicyFeature
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.utils.constants import ACTION
@@ -115,9 +117,6 @@ def resolve_checkpoint(checkpoint: str | Path, revision: str | None = None) -> P
     path = Path(checkpoint)
     if path.exists() or str(checkpoint).count("/") != 1 or str(checkpoint).startswith((".", "/", "~")):
         return path
-    from huggingface_hub import snapshot_download
-    from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
-
     try:
         return Path(snapshot_download(str(checkpoint), revision=revision, repo_type="model"))
     except (LocalEntryNotFoundError, HfHubHTTPError, OSError) as error:
@@ -131,8 +130,6 @@ def resolve_checkpoint(checkpoint: str | Path, revision: str | None = None) -> P
 def push_checkpoint(folder: str | Path, repo_id: str, private: bool = False) -> str:
     """Upload a configured ``pretrained_model`` folder to the Hub model repo ``repo_id`` (created if
     needed); returns the commit's URL."""
-    from huggingface_hub import HfApi
-
     api = HfApi()
     api.create_repo(repo_id, repo_type="model", private=private, exist_ok=True)
     info = api.upload_folder(

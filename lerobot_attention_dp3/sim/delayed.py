@@ -18,7 +18,9 @@ as if every chunk took ``d`` control ticks to compute (a fixed delay, so episode
 Counters over the episodes run so far: ``idle_ticks`` and ``ticks``, and the largest change of a body
 joint (degrees; the gripper, which the demonstrations open and close in one step, is left out) between
 consecutive commands, at the first command of each chunk (``boundary_jump``) and inside chunks
-(``within_jump``).
+(``within_jump``); under ``rtc`` also ``prefix_error``, the largest difference (normalised action
+units, [-1, 1]) between a new chunk's first ``d`` actions and the leftover ones the arm executes
+meanwhile.
 """
 
 from __future__ import annotations
@@ -63,7 +65,7 @@ class DelayedArmPolicy(SimulatedArmPolicy):
         self.rtc_config = rtc_config or RTCConfig()
         self.queue_threshold = int(queue_threshold)
         self.idle_ticks = self.ticks = 0
-        self.boundary_jump = self.within_jump = 0.0
+        self.boundary_jump = self.within_jump = self.prefix_error = 0.0
 
     def _load(self, env, calibration: dict) -> None:
         super()._load(env, calibration)
@@ -155,6 +157,10 @@ class DelayedArmPolicy(SimulatedArmPolicy):
         chunk = self.policy.predict_action_chunk(
             batch, inference_delay=self.delay, prev_chunk_left_over=left_over
         )
+        committed = 0 if left_over is None else min(self.delay, len(self._queue.get_left_over()))
+        if committed:  # how closely the new chunk keeps the actions the arm executes meanwhile
+            error = float((chunk[0, :committed] - left_over[:committed].to(chunk)).abs().max())
+            self.prefix_error = max(self.prefix_error, error)
         processed = self.postprocessor(chunk).squeeze(0)
         index = self._queue.get_action_index()
         self._in_flight = (chunk.squeeze(0).clone(), processed, self._tick + self.delay, index)
@@ -176,4 +182,5 @@ class DelayedArmPolicy(SimulatedArmPolicy):
             "idle_share": self.idle_ticks / max(self.ticks, 1),
             "boundary_jump": self.boundary_jump,
             "within_jump": self.within_jump,
+            "prefix_error": self.prefix_error,
         }

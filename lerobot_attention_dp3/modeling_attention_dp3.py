@@ -233,8 +233,9 @@ def rtc_guidance_strength(alpha_bar: float, max_guidance_weight: float) -> float
     would double the chunk time on a CPU), and cap the move at 1 so that at high noise, where the
     identity overstates how much ``x0`` follows ``x_t``, the prediction reaches the prefix and never
     overshoots it: ``x0' = x0 + min(1, (1 - tau) w) W (Y - x0)``. This returns ``min(1, (1 - tau) w)``.
-    The later, less noisy steps pull less (0.1 at the last of DP3's 10 steps with the default
-    ``max_guidance_weight=10``), so the model smooths the junction between prefix and new actions.
+    With DP3's schedule (10 DDIM steps of 100, squared cosine) the first five steps move all the way,
+    the next four 0.83-0.90, and the last 0.25 with LeRobot's default ``max_guidance_weight=10`` (0.98
+    with 100), where the model smooths the junction between the prefix and the new actions.
 
     ``alpha_bar``: the scheduler's cumulative product of ``1 - beta`` at the step, in (0, 1].
     """

@@ -105,6 +105,11 @@ def test_guided_chunk_keeps_the_committed_actions():
     assert float(error[:3].max()) < 0.1
     assert float(free_error[:3].min()) > 0.4
     assert float(error[:3].max()) < float(error[7:].min())  # the committed steps are held hardest
+    # A higher cap on RTC's weight lets the last, least noisy step pull harder (0.98 of the way at DP3's
+    # last step with 100, against 0.25 with LeRobot's default 10): the committed steps land within 0.01.
+    p.config.rtc_config = RTCConfig(max_guidance_weight=100.0)
+    held = p.predict_action_chunk(obs, noise=noise, inference_delay=3, prev_chunk_left_over=left)
+    assert float((held[0, :3] - left[:3]).abs().max()) < 0.01
 
 
 def test_epsilon_models_are_pulled_in_x0():

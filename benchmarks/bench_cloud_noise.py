@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from lerobot.processor import TransitionKey
 
-from lerobot_attention_dp3.configuration_attention_dp3 import OBS_POINT_CLOUD
+from lerobot_attention_dp3.configuration_attention_dp3 import OBS_POINT_CLOUD, camera_keys
 from lerobot_attention_dp3.perception import geometry
 from lerobot_attention_dp3.processor_attention_dp3 import AttentionDP3ObservationProcessorStep
 from lerobot_attention_dp3.sim.benchmark import WORKSPACE_MAX, WORKSPACE_MIN
@@ -44,7 +44,7 @@ def exact_height(env: SO101ClutterPickEnv, frame: dict, points: torch.Tensor) ->
     intrinsics = calib.depth
     rays = torch.as_tensor(geometry.pixel_rays(intrinsics.K, intrinsics.dist, intrinsics.width,
                                                intrinsics.height).T)
-    depth_m = torch.as_tensor(frame[f"observation.images.{env.camera.name}_depth"][..., 0] * DEPTH_UNIT_M,
+    depth_m = torch.as_tensor(frame[camera_keys(env.camera.name).depth][..., 0] * DEPTH_UNIT_M,
                               dtype=torch.float32)
     T_base_depth = torch.as_tensor(calib.T_base_depth, dtype=torch.float32)
     heights = geometry.backproject_to_base(depth_m, rays, T_base_depth)[2]

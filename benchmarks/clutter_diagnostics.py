@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from lerobot.processor import TransitionKey
 
-from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS
+from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, camera_keys
 from lerobot_attention_dp3.perception.segmentation import HsvSegmenter
 from lerobot_attention_dp3.processor_attention_dp3 import AttentionDP3ObservationProcessorStep
 from lerobot_attention_dp3.sim.benchmark import HSV_TARGET, WORKSPACE_MAX, WORKSPACE_MIN
@@ -116,8 +116,8 @@ def main() -> None:
             for seed in evaluation_seeds(args.episodes):
                 env.reset(seed=seed, options={"num_distractors": level})
                 frame = env.render_observation()
-                truth = frame[f"observation.images.{env.camera.name}_mask"][..., 0] > 127
-                guess = hsv.segment_frame(frame[f"observation.images.{env.camera.name}"])
+                truth = frame[camera_keys(env.camera.name).mask][..., 0] > 127
+                guess = hsv.segment_frame(frame[camera_keys(env.camera.name).rgb])
                 pixels.append(truth.mean())
                 ious.append((truth & guess).sum() / max(1, (truth | guess).sum()))
                 plain.append(lifted_target_points(steps[0.0], frame))

@@ -18,7 +18,7 @@ from huggingface_hub.constants import CONFIG_NAME
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from .augmentation import FieldAugmentation
 from .perception.calibration import CameraCalibration
@@ -30,6 +30,24 @@ OBS_POINT_CLOUD = "observation.point_cloud"
 OBS_ATTENTION_FIELDS = "observation.attention_fields"
 
 MASK_SOURCES = ("observation", "grounded_sam2", "hsv", "none")
+
+
+@dataclass(frozen=True)
+class CameraKeys:
+    """The observation (and dataset) keys of RGB-D camera ``<camera>``: ``rgb``
+    ``observation.images.<camera>`` as ``lerobot-record`` names a camera's colour stream, ``depth`` its
+    depth stream ``..._depth``, ``mask`` the target mask ``..._mask`` (an annotated dataset's, a
+    segmenter's or the simulator's)."""
+
+    rgb: str
+    depth: str
+    mask: str
+
+
+def camera_keys(camera: str) -> CameraKeys:
+    """The :class:`CameraKeys` of camera ``camera`` (every module builds its keys here)."""
+    rgb = f"{OBS_IMAGES}.{camera}"
+    return CameraKeys(rgb=rgb, depth=f"{rgb}_depth", mask=f"{rgb}_mask")
 FUSIONS = ("late", "shared", "early")
 FIELD_ENCODERS = ("scalar", "geometric", "gated")
 UNET_PRESETS = {
@@ -368,15 +386,15 @@ class AttentionDP3Config(PreTrainedConfig):
 
     @property
     def depth_key(self) -> str:
-        return f"observation.images.{self.camera}_depth"
+        return camera_keys(self.camera).depth
 
     @property
     def mask_key(self) -> str:
-        return f"observation.images.{self.camera}_mask"
+        return camera_keys(self.camera).mask
 
     @property
     def rgb_key(self) -> str:
-        return f"observation.images.{self.camera}"
+        return camera_keys(self.camera).rgb
 
     def set_dataset_feature_metadata(self, features: dict[str, dict]) -> None:
         """Record the dataset's state and action names and its masks' provenance (LeRobot's

@@ -38,6 +38,7 @@ from .configuration_attention_dp3 import (
     OBS_ATTENTION_FIELDS,
     OBS_POINT_CLOUD,
     AttentionDP3Config,
+    camera_keys,
 )
 from .perception import geometry
 from .perception.calibration import CameraCalibration
@@ -140,8 +141,8 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
                 f"dataset_depth_unit={self.dataset_depth_unit!r}: use 'mm' or 'm' "
                 "(the dataset's --dataset.depth_output_unit)."
             )
-        self.depth_key = f"observation.images.{self.camera}_depth"
-        self.mask_key = f"observation.images.{self.camera}_mask"
+        self.depth_key = camera_keys(self.camera).depth
+        self.mask_key = camera_keys(self.camera).mask
         self._device_cache: dict[torch.device, dict[str, Tensor]] = {}
         self._cache: OrderedDict[bytes, tuple[Tensor, Tensor | None]] = OrderedDict()
         self._last: tuple[Tensor, Tensor | None] | None = None
@@ -577,8 +578,8 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
     def __post_init__(self):
         if self.mask_source not in MASK_SOURCES:
             raise ValueError(f"mask_source={self.mask_source!r}: choose one of {MASK_SOURCES}.")
-        self.rgb_key = f"observation.images.{self.camera}"
-        self.mask_key = f"observation.images.{self.camera}_mask"
+        self.rgb_key = camera_keys(self.camera).rgb
+        self.mask_key = camera_keys(self.camera).mask
         self._segmenter = None
         if self.mask_source != "observation":
             from .perception.segmentation import make_segmenter

@@ -12,15 +12,16 @@ import pytest
 import torch
 
 from lerobot_attention_dp3 import AttentionDP3Config
+from lerobot_attention_dp3.configuration_attention_dp3 import camera_keys
 from lerobot_attention_dp3.perception.segmentation import HsvSegmenter
 from lerobot_attention_dp3.tools import annotate
-from lerobot_attention_dp3.tools.annotate import AnnotationError, annotate_dataset, main, mask_key_for
+from lerobot_attention_dp3.tools.annotate import AnnotationError, annotate_dataset, main
 from lerobot_attention_dp3.tools.synthetic import make_calibration
 from tests.tiny_segmenters import save_tiny_grounded_sam2
 
 H, W = 48, 64
 EPISODES, FRAMES = 2, 3
-RGB, DEPTH, MASK = "observation.images.front", "observation.images.front_depth", mask_key_for("front")
+RGB, DEPTH, MASK = "observation.images.front", "observation.images.front_depth", camera_keys("front").mask
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from lerobot_attention_dp3.calibrate.geometry import project
+from lerobot_attention_dp3.configuration_attention_dp3 import camera_keys
 from lerobot_attention_dp3.perception.calibration import CalibrationError, CameraCalibration
 
 # Points closer to the camera plane than this (metres) are not drawn (projection is undefined behind it).
@@ -138,7 +139,7 @@ def load_dataset_frame(repo_id: str, index: int, camera: str, root: str | Path |
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     dataset = LeRobotDataset(repo_id, root=root, return_uint8=True)
-    key = f"observation.images.{camera}"
+    key = camera_keys(camera).rgb
     if key not in dataset.meta.features:
         cams = [k for k in dataset.meta.features if k.startswith("observation.images.")]
         raise CalibrationError(f"Dataset {repo_id}: no feature {key!r} (it has {cams}). Pass --camera.")

@@ -87,6 +87,7 @@ from lerobot.processor import (
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 
+from ..configuration_attention_dp3 import camera_keys
 from .faults import SAFETY_CHANNEL_KEY, log_to_rerun
 
 logger = logging.getLogger(__name__)
@@ -177,8 +178,8 @@ class AttentionDP3ObservationGuardStep(ObservationProcessorStep):
             raise ValueError(
                 f"min_valid_depth_fraction={self.min_valid_depth_fraction}: give a share of pixels in [0, 1)."
             )
-        self.depth_key = f"observation.images.{self.camera}_depth"
-        self.rgb_key = f"observation.images.{self.camera}"
+        self.depth_key = camera_keys(self.camera).depth
+        self.rgb_key = camera_keys(self.camera).rgb
         self.shared = pair_channel(self.channel, "guard")
         self.holds = 0
         self.last_reason: str | None = None

@@ -49,6 +49,7 @@ import sys
 import time
 from pathlib import Path
 
+from lerobot_attention_dp3.configuration_attention_dp3 import camera_keys
 from lerobot_attention_dp3.sim.outcomes import OUTCOMES
 from lerobot_attention_dp3.sim.record import DEFAULT_REPO_ID as REPO_ID
 
@@ -427,7 +428,7 @@ def _recorded_settings(dataset: Path, camera: str) -> dict:
     names = list(features["action"]["names"])
     action_space = next((k for k, v in ACTION_SPACES.items() if list(v) == names), names)
     settings = {"num_episodes": info["total_episodes"], "action_space": action_space}
-    image = features.get(f"observation.images.{camera}")
+    image = features.get(camera_keys(camera).rgb)
     if image is not None:
         height, width = image["shape"][:2]
         settings["camera"] = {"width": width, "height": height}

@@ -36,6 +36,7 @@ import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from tqdm import tqdm
 
+from lerobot_attention_dp3.configuration_attention_dp3 import camera_keys
 from lerobot_attention_dp3.sim.env import (
     ACTION_SPACES,
     DEFAULT_ACTION_SPACE,
@@ -176,7 +177,7 @@ def _run_episode(env: SO101ClutterPickEnv, dataset: LeRobotDataset, episode_seed
     env.reset(seed=episode_seed)
     expert = env.expert()
     noise = np.random.default_rng([episode_seed, _DART_STREAM])
-    depth_key = f"observation.images.{env.camera.name}_depth"
+    depth_key = camera_keys(env.camera.name).depth
     first_depth = None
     succeeded_at = None  # env.steps after the step that succeeded
     while env.steps < env.max_episode_steps or succeeded_at is not None:
@@ -291,7 +292,7 @@ def _check_readback(config: RecordConfig, root: Path, frames: int, first_depth: 
     """Reopen the dataset and check its size and that frame 0's depth reads back as float millimetres:
     exactly from image storage, within :data:`VIDEO_DEPTH_TOLERANCE_MM` (median) from a video."""
     dataset = LeRobotDataset(config.repo_id, root=root)
-    key = f"observation.images.{config.camera.name}_depth"
+    key = camera_keys(config.camera.name).depth
     depth = dataset[0][key]
     expected = first_depth[..., 0].astype(np.float32)
     same_shape = depth.shape == (1, *expected.shape)
@@ -329,7 +330,7 @@ def dataset_card(config: RecordConfig, summary: RecordSummary, calibration: dict
     """The dataset's README.md: keys, units, camera, calibration and how it was made (``made_by``: the
     command or call that produced it)."""
     cam = config.camera
-    img = f"observation.images.{cam.name}"
+    img = camera_keys(cam.name).rgb
     hw = f"{cam.height}, {cam.width}"
     kind = "video" if config.video else "image"
     versions = ", ".join(

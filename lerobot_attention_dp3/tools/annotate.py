@@ -37,6 +37,7 @@ import pyarrow.parquet as pq
 import torch
 from tqdm import tqdm
 
+from lerobot_attention_dp3.configuration_attention_dp3 import camera_keys
 from lerobot_attention_dp3.perception.segmentation import (
     DEFAULT_DETECTOR,
     DEFAULT_SAM,
@@ -68,11 +69,6 @@ class AnnotationSummary:
     empty_frames: int
     episodes: int
     resumed_episodes: int
-
-
-def mask_key_for(camera: str) -> str:
-    """The dataset key of a camera's target mask: ``observation.images.<camera>_mask``."""
-    return f"observation.images.{camera}_mask"
 
 
 def _episode_file(work: Path, episode: int) -> Path:
@@ -245,7 +241,7 @@ def annotate_dataset(
         raise AnnotationError(f"batch size must be >= 1, got {batch_size}")
 
     source = LeRobotDataset(repo_id, root=root)
-    rgb_key, mask_key = f"observation.images.{camera}", mask_key_for(camera)
+    rgb_key, mask_key = camera_keys(camera).rgb, camera_keys(camera).mask
     cameras = [
         k.removeprefix("observation.images.")
         for k in source.meta.camera_keys

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..configuration_attention_dp3 import camera_keys
+
 WORKSPACE_MIN = [0.0, -0.3, 0.002]
 WORKSPACE_MAX = [0.45, 0.3, 0.3]
 
@@ -64,7 +66,7 @@ def query_checkpoint(checkpoint: Path, seed: int) -> tuple[np.ndarray, np.ndarra
     scene = Scene.sample(rng, num_distractors=2)
     frame = render(scene, calib)
     states, actions = expert_episode(scene, rng, length=24)
-    cam = f"observation.images.{calib.camera}"
+    cam = camera_keys(calib.camera).rgb
     observation = {
         cam: torch.from_numpy(frame["rgb"]).permute(2, 0, 1)[None].float() / 255,
         f"{cam}_depth": (

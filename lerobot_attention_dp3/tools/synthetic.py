@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ..configuration_attention_dp3 import camera_keys
 from ..perception.calibration import CameraCalibration, CameraIntrinsics
 
 TASK = "pick up the magenta cube"
@@ -149,7 +150,7 @@ def expert_episode(scene: Scene, rng: np.random.Generator, length: int) -> tuple
 
 def features(calib: CameraCalibration) -> dict:
     """LeRobot feature spec of the dataset (the plugin's keys for camera ``calib.camera``)."""
-    cam = f"observation.images.{calib.camera}"
+    cam = camera_keys(calib.camera).rgb
     names = ["height", "width", "channels"]
     return {
         cam: {"dtype": "image", "shape": (calib.color.height, calib.color.width, 3), "names": names},
@@ -197,7 +198,7 @@ def make_dataset(
         repo_id, FPS, features=features(calib), root=partial, robot_type="synthetic", use_videos=False
     )
     rng = np.random.default_rng(seed)
-    cam = f"observation.images.{calib.camera}"
+    cam = camera_keys(calib.camera).rgb
     for _ in tqdm(range(num_episodes), desc="synthetic episodes", unit="episode"):
         scene = Scene.sample(rng, num_distractors)
         frame = render(scene, calib)

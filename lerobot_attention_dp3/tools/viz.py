@@ -55,7 +55,7 @@ except ImportError as e:  # pragma: no cover - depends on the installed extras
 from lerobot.utils.constants import OBS_STATE
 from matplotlib import colormaps
 
-from ..configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
+from ..configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD, camera_keys
 from ..perception.calibration import CameraCalibration, CameraIntrinsics
 from ..perception.geometry import FIELD_NAMES
 from ..processor_attention_dp3 import DEPTH_UNITS_M, AttentionDP3ObservationProcessorStep
@@ -234,9 +234,9 @@ class PolicyView:
         self.point_radius = point_radius
         self.axis_length = axis_length
         camera = calibration.camera
-        self.rgb_key = f"observation.images.{camera}"
-        self.depth_key = f"observation.images.{camera}_depth"
-        self.mask_key = f"observation.images.{camera}_mask"
+        self.rgb_key = camera_keys(camera).rgb
+        self.depth_key = camera_keys(camera).depth
+        self.mask_key = camera_keys(camera).mask
         self.recording.send_blueprint(self._blueprint())
         self._log_static()
 
@@ -468,7 +468,7 @@ def _dataset_preprocessor(args: argparse.Namespace, dataset: Any):
             "--workspace-max X Y Z, robot base frame, metres)."
         )
     calibration = CameraCalibration.load(args.calibration_file)
-    has_mask = f"observation.images.{calibration.camera}_mask" in dataset.meta.features
+    has_mask = camera_keys(calibration.camera).mask in dataset.meta.features
     config_class = AttentionDP3Config if has_mask else DP3Config
     config = config_class(
         calibration=calibration.to_dict(), camera=calibration.camera, workspace_min=args.workspace_min,

@@ -18,7 +18,8 @@ as if every chunk took ``d`` control ticks to compute (a fixed delay, so episode
 Counters over the episodes run so far: ``idle_ticks`` and ``ticks``, and the largest change of a body
 joint (degrees; the gripper, which the demonstrations open and close in one step, is left out) between
 consecutive commands, at the first command of each chunk (``boundary_jump``) and inside chunks
-(``within_jump``); under ``rtc`` also ``prefix_error``, the largest difference (normalised action
+(``within_jump``), leaving out the first command of an episode (the move out of the start pose, the same
+under every engine); under ``rtc`` also ``prefix_error``, the largest difference (normalised action
 units, [-1, 1]) between a new chunk's first ``d`` actions and the leftover ones the arm executes
 meanwhile.
 """
@@ -75,6 +76,7 @@ class DelayedArmPolicy(SimulatedArmPolicy):
         super().reset(env)
         self._tick = 0
         self._last_command: np.ndarray | None = None
+        self._commanded = False  # whether the policy has sent a command yet this episode
         self._chunk_start = False
         # sync: the chunk's first action, held back until the delay has passed
         self._held_back: np.ndarray | None = None
@@ -98,12 +100,14 @@ class DelayedArmPolicy(SimulatedArmPolicy):
         if command is None:  # nothing to execute yet: the arm holds (its start position at first)
             self.idle_ticks += 1
             command = self._last_command if self._last_command is not None else self._env.state()
-        elif self._last_command is not None:
-            jump = float(np.abs(command - self._last_command)[..., :-1].max())  # body joints, degrees
-            if self._chunk_start:
-                self.boundary_jump = max(self.boundary_jump, jump)
-            else:
-                self.within_jump = max(self.within_jump, jump)
+        else:
+            if self._commanded:  # not the move out of the start pose
+                jump = float(np.abs(command - self._last_command)[..., :-1].max())  # body joints, degrees
+                if self._chunk_start:
+                    self.boundary_jump = max(self.boundary_jump, jump)
+                else:
+                    self.within_jump = max(self.within_jump, jump)
+            self._commanded = True
         self._chunk_start = False
         self.ticks += 1
         self._tick += 1

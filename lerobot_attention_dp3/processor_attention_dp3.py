@@ -348,13 +348,11 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
             self._check_rollout_depth_unit(depth, unit_m)
         masks = None
         if self.use_mask:
-            if self.mask_key not in observation and training:
+            if self.mask_key not in observation:
                 raise KeyError(
                     f"The observation has no '{self.mask_key}'. Annotate the dataset with masks "
                     "(attention-dp3-annotate) or choose a segmenter, or train policy type dp3."
-                )
-            if self.mask_key not in observation:
-                raise KeyError(
+                    if training else
                     f"The robot's observation has no '{self.mask_key}': this checkpoint takes its masks "
                     "with the observation (trained on annotated masks), and no action was computed. "
                     "Configure it for the arm with an online segmenter first: attention-dp3-configure "

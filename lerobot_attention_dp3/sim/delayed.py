@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from lerobot.policies.rtc import ActionQueue
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
+from lerobot.rollout.inference.rtc import _normalize_prev_actions_length
 
 from lerobot_attention_dp3.chunk_schedule import chunk_schedule
 from lerobot_attention_dp3.sim.evaluate import SimulatedArmPolicy
@@ -152,11 +153,8 @@ class DelayedArmPolicy(SimulatedArmPolicy):
 
     def _start_inference(self, observation: dict[str, Any]) -> None:
         left_over = self._queue.get_left_over()
-        if left_over is not None:
-            horizon = self.rtc_config.execution_horizon
-            padded = torch.zeros(horizon, left_over.shape[-1], dtype=left_over.dtype)
-            padded[: min(horizon, len(left_over))] = left_over[:horizon]
-            left_over = padded
+        if left_over is not None:  # padded or cut to the execution horizon by the engine's own function
+            left_over = _normalize_prev_actions_length(left_over, self.rtc_config.execution_horizon)
         batch = self.preprocessor(dict(observation))
         chunk = self.policy.predict_action_chunk(
             batch, inference_delay=self.delay, prev_chunk_left_over=left_over

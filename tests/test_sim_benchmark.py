@@ -159,6 +159,9 @@ def test_miniature_benchmark_writes_json_table_and_plot(tmp_path):
     assert "steps after each success" not in str(refused.value)
     with pytest.raises(SystemExit, match="3 steps after each success but --steps-after-success is 10"):
         main([*mini[:-2], "--levels", "0"])
+    refusal = "recorded under clean perception but --record-perception is realistic"
+    with pytest.raises(SystemExit, match=refusal):
+        main([*mini, "--record-perception", "realistic"])
     # A dataset recorded before meta/recording.json existed is checked on what meta/info.json holds.
     (out / "dataset" / "meta" / "recording.json").unlink()
     with pytest.raises(SystemExit, match="joint actions but --action-space is ee_delta"):

@@ -230,3 +230,32 @@ def test_video_storage_reads_back_like_lerobot_record_writes_it(tmp_path):
     truth_mask = frame[f"{KEY}_mask"][..., 0] > 0
     assert (mask & truth_mask).sum() / (mask | truth_mask).sum() > 0.9
     assert "video storage" in (config.root / "README.md").read_text()
+
+
+def test_realistic_recording_has_a_realsense_and_a_segmenter_and_the_same_demos(recorded, tmp_path):
+    """The same seed under perception="realistic": the same actions and states, depth with a D435's
+    error (millimetre steps, holes, values off the exact render), masks off the ground truth somewhere,
+    and a calibration whose depth sensor sits 15 mm from the colour camera."""
+    config, summary = recorded
+    real = dataclasses.replace(config, root=tmp_path / "real", num_episodes=1, perception="realistic")
+    again = record_dataset(real, progress=False)
+    assert again.episode_seeds == summary.episode_seeds[:1]
+    clean, noisy = _table(config.root), _table(real.root)
+    clean = clean[clean["episode_index"] == 0]
+    for column in ("action", "observation.state"):
+        np.testing.assert_array_equal(np.stack(clean[column]), np.stack(noisy[column]))
+    exact = LeRobotDataset(REPO_ID, root=config.root)[0][f"{KEY}_depth"][0].numpy()
+    depth = LeRobotDataset(REPO_ID, root=real.root)[0][f"{KEY}_depth"][0].numpy()
+    both = (exact > 0) & (depth > 0)
+    assert np.array_equal(depth, np.round(depth))  # whole millimetres, the z16 unit
+    assert ((exact > 0) & (depth == 0)).sum() > 0  # holes and shadows
+    difference = np.abs(depth[both] - exact[both])
+    assert 0.3 < np.median(difference) < 5.0  # about the 1-2 mm RMS at 0.5-0.8 m, not a different scene
+    masks = [x["bytes"] for x in _table(real.root)[f"{KEY}_mask"]]
+    assert masks != [x["bytes"] for x in clean[f"{KEY}_mask"]]
+    calibration = CameraCalibration.load(real.root / "calibration.json")
+    np.testing.assert_allclose(calibration.T_color_depth[:3, 3], [0.015, 0.0, 0.0], atol=1e-9)
+    assert read_recording_settings(real.root)["perception"] == "realistic"
+    assert "perception condition `realistic`" in (real.root / "README.md").read_text()
+    with pytest.raises(ValueError, match="perception condition 'foggy' is unknown"):
+        dataclasses.replace(config, perception="foggy")

@@ -51,6 +51,7 @@ from pathlib import Path
 
 from lerobot_attention_dp3.configuration_attention_dp3 import camera_keys
 from lerobot_attention_dp3.sim.outcomes import OUTCOMES
+from lerobot_attention_dp3.sim.perception import PERCEPTION_CONDITIONS, perception_condition
 from lerobot_attention_dp3.sim.record import DEFAULT_REPO_ID as REPO_ID
 
 # The paper's exact model, the reference row: its scalar field encoders, trained without augmentations.
@@ -111,8 +112,9 @@ def train(variant: str, dataset: Path, run: Path, args: argparse.Namespace) -> P
         command = [
             *VARIANTS[variant],
             f"--policy.calibration_file={dataset / 'calibration.json'}",
-            f"--policy.workspace_min=[{','.join(map(str, WORKSPACE_MIN))}]",
+            f"--policy.workspace_min=[{','.join(map(str, [*WORKSPACE_MIN[:2], args.crop_floor]))}]",
             f"--policy.workspace_max=[{','.join(map(str, WORKSPACE_MAX))}]",
+            f"--policy.outlier_min_points={args.outlier_min_points}",
             f"--policy.unet_preset={args.unet_preset}",
             f"--policy.num_points={args.num_points}",
             f"--policy.n_obs_steps={args.n_obs_steps}",
@@ -159,8 +161,6 @@ def perception_record(conditions: list[str]) -> dict | None:
     """What ``results.json`` records of a run's perception conditions under ``config["perception"]``:
     each condition's parameters by name (:mod:`lerobot_attention_dp3.sim.perception`), ``None`` for a
     run in clean perception only."""
-    from lerobot_attention_dp3.sim.perception import perception_condition
-
     shown = [name for name in conditions if name != "clean"]
     return {name: perception_condition(name).to_dict() for name in conditions} if shown else None
 
@@ -395,6 +395,7 @@ _RECORDED_AS = {
     "seed": ("base seed {}", "--seed"),
     "dart_sigma": ("DART noise {}", "--dart-sigma"),
     "steps_after_success": ("{} steps after each success", "--steps-after-success"),
+    "perception": ("demonstrations recorded under {} perception", "--record-perception"),
 }
 
 
@@ -407,6 +408,7 @@ def _record_config(dataset: Path, args: argparse.Namespace):
         root=dataset, repo_id=REPO_ID, num_episodes=args.episodes, seed=args.seed,
         camera=RGBDCameraConfig(width=args.width, height=args.height), dart_sigma=args.dart_sigma,
         action_space=args.action_space, steps_after_success=args.steps_after_success,
+        perception=args.record_perception,
     )
 
 
@@ -422,7 +424,7 @@ def _recorded_settings(dataset: Path, camera: str) -> dict:
     except ValueError as err:
         raise SystemExit(f"error: {err}") from None
     if settings is not None:
-        return settings
+        return {"perception": "clean", **settings}  # recorded before the field: exact observations
     info = json.loads((dataset / "meta" / "info.json").read_text())
     features = info["features"]
     names = list(features["action"]["names"])
@@ -534,6 +536,12 @@ def parser() -> argparse.ArgumentParser:
         "realsense_depth, segmenter_masks, two_sensors, realistic); all but clean, and dropout:P masks, run "
         "the policy through the robot's pipeline, with its fault path for missed masks",
     )
+    p.add_argument(
+        "--record-perception", default="clean", choices=sorted(PERCEPTION_CONDITIONS),
+        help="perception condition the demonstrations are recorded under (realistic: the depth and masks "
+        "of a dataset recorded with a RealSense on a real arm and annotated by a segmenter); clean records "
+        "exact observations",
+    )
     p.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3, 4, 5])
     p.add_argument(
         "--episodes", type=int, default=100,
@@ -561,6 +569,17 @@ def parser() -> argparse.ArgumentParser:
         "--steps-after-success", type=int, default=10,
         help="control steps each demonstration goes on recording after the step that succeeds (the end "
              "of the lift and the hold; with 0 the policies stop lifting just short of the success height)",
+    )
+    p.add_argument(
+        "--crop-floor", type=float, default=WORKSPACE_MIN[2],
+        help="metres above the table where the point cloud's crop starts (workspace_min z); the README "
+        "recommends 0.01 with a RealSense, with --outlier-min-points 3 (BENCHMARKS.md, \"The crop under "
+        "RealSense depth\")",
+    )
+    p.add_argument(
+        "--outlier-min-points", type=int, default=0,
+        help="--policy.outlier_min_points of every trained policy: drop the points of 1 cm voxels with fewer "
+        "points (0: no filter)",
     )
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--unet-preset", default="small", help="small on CPU; dp3 for the paper's U-Net on a GPU")

@@ -49,6 +49,7 @@ from lerobot_attention_dp3.sim.env import (
     check_action_space,
     dataset_features,
 )
+from lerobot_attention_dp3.sim.perception import PERCEPTION_CONDITIONS, perception_condition
 from lerobot_attention_dp3.sim.scene import DISTRACTOR_SETS, RGBDCameraConfig
 
 DEFAULT_REPO_ID = "local/so101_clutter_pick"
@@ -88,6 +89,13 @@ class RecordConfig:
             episode as observations; without these steps the end of the lift is never one, and the
             policies learned to stop just short of the success height. 0 here; the benchmark records
             10, with which "lifted too little" fell from 6 of 50 episodes to 0 (BENCHMARKS.md).
+        perception: the sensor the demonstrations are recorded with, a name of
+            :data:`~lerobot_attention_dp3.sim.perception.PERCEPTION_CONDITIONS`: ``"clean"`` (exact
+            depth, ground-truth masks, one camera) or, for example, ``"realistic"`` (a D435's depth error
+            and separate depth sensor, a segmenter's mask errors), what a dataset recorded on a real arm
+            and annotated by a segmenter holds. The expert acts on the simulator's state either way, so
+            the same seed gives the same demonstrations under every condition; only the observations
+            differ. ``calibration.json`` is the condition's camera (its depth-to-colour offset).
     """
 
     root: Path
@@ -104,9 +112,11 @@ class RecordConfig:
     action_space: str = DEFAULT_ACTION_SPACE
     video: bool = False
     steps_after_success: int = 0
+    perception: str = "clean"
 
     def __post_init__(self) -> None:
         check_action_space(self.action_space)
+        perception_condition(self.perception)
         if self.num_episodes < 1 or self.num_episodes > SEED_STRIDE // 4:
             raise ValueError(f"num_episodes is {self.num_episodes}: record 1..{SEED_STRIDE // 4} episodes.")
         if not 0 <= self.seed < _MAX_SEED:
@@ -225,6 +235,7 @@ def record_dataset(config: RecordConfig, progress: bool = True, command: str | N
         max_distractors=config.distractors[1],
         max_episode_steps=config.max_episode_steps,
         action_space=config.action_space,
+        perception=perception_condition(config.perception),
     )
     dataset = LeRobotDataset.create(
         repo_id=config.repo_id,
@@ -326,6 +337,23 @@ _ACTION_MEANING = {
 }
 
 
+def _sensor_text(config: RecordConfig) -> str:
+    """The dataset card's sentence on what gives colour, depth and masks under ``config.perception``."""
+    condition = perception_condition(config.perception)
+    camera = condition.camera(config.camera)
+    if camera.separate_depth:
+        text = (f"Colour and depth come from two MuJoCo cameras with the same intrinsics, the depth sensor "
+                f"at {list(camera.depth_offset_m)} m in the colour camera's frame (`T_color_depth`)")
+    else:
+        text = "One MuJoCo camera gives colour and depth (same intrinsics, `T_color_depth` = identity)"
+    errors = [part for part, on in (("a RealSense D435's depth error", condition.depth is not None),
+                                    ("a segmenter's mask errors", condition.masks is not None)) if on]
+    if errors:
+        text += (f"; the observations carry {' and '.join(errors)} (perception condition "
+                 f"`{config.perception}`, `lerobot_attention_dp3.sim.perception`)")
+    return text
+
+
 def dataset_card(config: RecordConfig, summary: RecordSummary, calibration: dict, made_by: str) -> str:
     """The dataset's README.md: keys, units, camera, calibration and how it was made (``made_by``: the
     command or call that produced it)."""
@@ -394,7 +422,7 @@ cube is still held at its end.
 
 ## Camera and calibration
 
-One MuJoCo camera gives colour and depth (same intrinsics, `T_color_depth` = identity): vertical field
+{_sensor_text(config)}: vertical field
 of view {cam.fovy_deg} degrees, fx = fy = {K[0][0]:.4f}, cx = {K[0][2]}, cy = {K[1][2]}, no distortion.
 It sits at {list(cam.position)} m in the robot base frame looking at {list(cam.look_at)} m.
 `calibration.json` (the `lerobot_attention_dp3.calibration/1` schema) holds the full calibration;
@@ -462,6 +490,11 @@ def main(argv: list[str] | None = None) -> None:
         help="control steps recorded after the success while the expert lifts on and holds (the "
              "benchmark records 10: policies trained without them stop just short of the success height)",
     )
+    parser.add_argument(
+        "--perception", default=RecordConfig.perception, choices=sorted(PERCEPTION_CONDITIONS),
+        help="the sensor's errors in the recorded observations (lerobot_attention_dp3.sim.perception); "
+             "realistic: as a real arm's RealSense and segmenter would record them",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --root")
     args = parser.parse_args(argv)
     argv = sys.argv[1:] if argv is None else argv
@@ -483,6 +516,7 @@ def main(argv: list[str] | None = None) -> None:
             action_space=args.action_space,
             video=args.video,
             steps_after_success=args.steps_after_success,
+            perception=args.perception,
         )
         summary = record_dataset(
             config, command="python -m lerobot_attention_dp3.sim.record " + shlex.join(argv)

@@ -1,8 +1,11 @@
 """Policy latency and memory: dp3 vs attention_dp3 at the same U-Net, fp32 vs bf16, and the CPU floor.
 
-fp32 runs twice on CPU: with MKL-packed weights (``cpu_packed_weights``, the default) and with a single
-copy of the weights (``float32-single``). ``--compile`` adds both dtypes with ``compile_model``
-(``float32-compiled``, ``bfloat16-compiled``); their first call, which compiles, is printed apart.
+On CPU each precision runs with pre-packed weights (``float32-packed``, ``bfloat16-packed``: MKL and
+oneDNN, forced on) and with a single copy of the weights (``-single``: ``cpu_packed_weights=false``),
+and ``auto`` runs the defaults (``inference_dtype=auto``, packing chosen by timing on the first chunk):
+the lines at the end say which path it took and whether that was the fastest measured. ``--compile``
+adds both dtypes with ``compile_model`` (``float32-compiled``, ``bfloat16-compiled``); their first call,
+which compiles, is printed apart.
 
 Each configuration runs in its own subprocess (clean peak-memory figures). For each it prints the median
 latency of a chunk-producing ``select_action`` call (batch 1, preprocessed observation, 10 DDIM steps),
@@ -58,10 +61,15 @@ def measure(policy_type: str, preset: str, variant: str, device: str, repeats: i
     cfg_cls, policy_cls = (
         (DP3Config, DP3Policy) if policy_type == "dp3" else (AttentionDP3Config, AttentionDP3Policy)
     )
+    from lerobot_attention_dp3.inference import cpu
+
     torch.manual_seed(0)
+    dtype_name, _, path = variant.partition("-")
+    if path == "packed":  # the packed path wins the first chunk's timing whatever it measures
+        cpu.MIN_SPEEDUP = 0.0
     policy = policy_cls(config(
-        cfg_cls, unet_preset=preset, inference_dtype=variant.split("-")[0], num_points=1024, device=device,
-        cpu_packed_weights=variant != "float32-single", compile_model=variant.endswith("-compiled"),
+        cfg_cls, unet_preset=preset, inference_dtype=dtype_name, num_points=1024, device=device,
+        cpu_packed_weights=path != "single", compile_model=path == "compiled",
     ))
     policy = policy.to(device).eval()
     obs = {k: v[:1, -1].to(device) for k, v in batch(b=1).items() if k != "action"}
@@ -88,7 +96,22 @@ def measure(policy_type: str, preset: str, variant: str, device: str, repeats: i
         "params_m": sum(p.numel() for p in policy.model.parameters()) / 1e6,
         "latency_s": statistics.median(times), "fastest_s": min(times), "peak_mb": peak,
         "chunk": chunk.tolist(), "action": action.tolist(),
+        **dict(zip(("resolved_dtype", "packed"), _path_taken(policy), strict=True)),
     }
+
+
+def _path_taken(policy) -> tuple[str, bool]:
+    """The (dtype, packed) the policy's batch-1 chunks ran with (see InferenceUnets.path)."""
+    paths = policy._inference_unets.paths
+    dtype, packed = next(iter(paths.values())) if paths else (torch.float32, False)
+    return str(dtype).removeprefix("torch."), packed
+
+
+def fastest_path(runs: dict, variants: list[str], policy_type: str, dtype: str) -> tuple[str, dict]:
+    """The fastest measured eager path of ``dtype`` (by median chunk): its variant name and run."""
+    names = [v for v in variants if v.startswith(dtype) and not v.endswith("-compiled")]
+    name = min(names, key=lambda v: runs[policy_type, v]["latency_s"])
+    return name, runs[policy_type, name]
 
 
 def run_subprocess(args: list[str]) -> dict:
@@ -112,7 +135,10 @@ def main() -> None:
         return
     mem = "peak GPU MB" if args.device == "cuda" else "peak RSS MB"
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}")
-    variants = ["float32", "float32-single", "bfloat16"] if args.device == "cpu" else ["float32", "bfloat16"]
+    if args.device == "cpu":
+        variants = ["float32-packed", "float32-single", "bfloat16-packed", "bfloat16-single", "auto"]
+    else:
+        variants = ["float32", "bfloat16", "auto"]
     if args.compile:
         variants += ["float32-compiled", "bfloat16-compiled"]
     for preset in args.presets:
@@ -140,21 +166,24 @@ def main() -> None:
                   f"(runs {', '.join(f'{x['latency_s']:.3f}' for x in results)}; "
                   f"fastest {r['fastest_s']:.3f})  "
                   f"{mem} {r['peak_mb']:.0f}{compiled}")
-        base, attn = runs["dp3", "float32"], runs["attention_dp3", "float32"]
-        print(f"{preset}: attention branch "
+        def fastest(policy_type: str, dtype: str, runs: dict = runs) -> tuple[str, dict]:
+            return fastest_path(runs, variants, policy_type, dtype)
+
+        base, attn = runs["dp3", "auto"], runs["attention_dp3", "auto"]
+        print(f"{preset}: attention branch (default path) "
               f"{(attn['latency_s'] / base['latency_s'] - 1) * 100:+.1f} % latency "
               f"({(attn['fastest_s'] / base['fastest_s'] - 1) * 100:+.1f} % fastest chunk), "
               f"{attn['peak_mb'] - base['peak_mb']:+.0f} MB peak memory, "
               f"+{attn['params_m'] - base['params_m']:.2f} M params")
         for policy_type in ("dp3", "attention_dp3"):
-            fp32, bf16 = runs[policy_type, "float32"], runs[policy_type, "bfloat16"]
+            (_, fp32), (_, bf16) = fastest(policy_type, "float32"), fastest(policy_type, "bfloat16")
             diff = np.abs(np.array(fp32["chunk"]) - np.array(bf16["chunk"]))
             print(f"{preset}: {policy_type} bf16 {bf16['latency_s']:.3f} s vs fp32 {fp32['latency_s']:.3f} s "
                   f"({fp32['latency_s'] / bf16['latency_s']:.2f}x); "
                   f"normalised action difference max {diff.max():.4f}, "
                   f"mean {diff.mean():.4f}")
         for policy_type in ("dp3", "attention_dp3") if args.compile else ():
-            fp32 = runs[policy_type, "float32"]
+            _, fp32 = fastest(policy_type, "float32")
             for variant in ("float32-compiled", "bfloat16-compiled"):
                 r = runs[policy_type, variant]
                 diff = np.abs(np.array(fp32["chunk"]) - np.array(r["chunk"]))
@@ -165,17 +194,32 @@ def main() -> None:
                       f"action difference max {diff.max():.4f}")
         if args.device == "cpu":
             for policy_type in ("dp3", "attention_dp3"):
-                packed, single = runs[policy_type, "float32"], runs[policy_type, "float32-single"]
-                print(f"{preset}: {policy_type} fp32 packed weights {packed['latency_s']:.3f} s "
-                      "vs single copy "
-                      f"{single['latency_s']:.3f} s ({single['latency_s'] / packed['latency_s']:.2f}x), "
-                      f"{packed['peak_mb'] - single['peak_mb']:+.0f} MB peak memory")
+                for dtype in ("float32", "bfloat16"):
+                    packed = runs[policy_type, f"{dtype}-packed"]
+                    single = runs[policy_type, f"{dtype}-single"]
+                    print(f"{preset}: {policy_type} {dtype} packed weights {packed['latency_s']:.3f} s "
+                          f"vs single copy {single['latency_s']:.3f} s "
+                          f"({single['latency_s'] / packed['latency_s']:.2f}x), "
+                          f"{packed['peak_mb'] - single['peak_mb']:+.0f} MB peak memory")
+        for policy_type in ("dp3", "attention_dp3"):
+            auto = runs[policy_type, "auto"]
+            best = min((v for v in variants if not v.endswith("-compiled") and v != "auto"),
+                       key=lambda v: runs[policy_type, v]["latency_s"])
+            took = f"{auto['resolved_dtype']}, {'packed weights' if auto['packed'] else 'single copy'}"
+            print(f"{preset}: {policy_type} default path (auto) took {took}: {auto['latency_s']:.3f} s; "
+                  f"fastest measured path {best} {runs[policy_type, best]['latency_s']:.3f} s "
+                  f"({auto['latency_s'] / runs[policy_type, best]['latency_s']:.2f}x)")
         if preset == "dp3" and args.device == "cpu":
             gbs = read_bandwidth_gbs()
             weights_gb = base["params_m"] * 1e6 * 4 / 1e9
             floor = weights_gb / gbs * 10
             print(f"read bandwidth {gbs:.1f} GB/s; fp32 weights {weights_gb:.2f} GB "
-                  f"-> floor {floor:.3f} s per 10-step chunk")
+                  f"-> floor {floor:.3f} s per 10-step chunk (bf16: {floor / 2:.3f} s)")
+            for dtype, dtype_floor in (("float32", floor), ("bfloat16", floor / 2)):
+                name, r = fastest("dp3", dtype)
+                print(f"dp3 {dtype}: fastest path {name} {r['latency_s']:.3f} s (fastest chunk "
+                      f"{r['fastest_s']:.3f}) = {r['latency_s'] / dtype_floor:.2f}x its floor "
+                      f"({r['fastest_s'] / dtype_floor:.2f}x)")
     print(f"(run at {time.strftime('%Y-%m-%d %H:%M')}, "
           f"max RSS of this parent {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024} MB)")
 

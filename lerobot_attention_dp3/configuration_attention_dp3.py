@@ -50,6 +50,9 @@ def camera_keys(camera: str) -> CameraKeys:
     return CameraKeys(rgb=rgb, depth=f"{rgb}_depth", mask=f"{rgb}_mask")
 FUSIONS = ("late", "shared", "early")
 FIELD_ENCODERS = ("scalar", "geometric", "gated")
+# "auto": the faster of float32 and, on a CPU with native bf16 instructions, bfloat16
+# (lerobot_attention_dp3.inference.cpu.candidate_dtypes).
+INFERENCE_DTYPES = ("auto", "float32", "bfloat16")
 UNET_PRESETS = {
     "dp3": (512, 1024, 2048),
     "simple": (128, 256, 384),
@@ -126,10 +129,10 @@ class AttentionDP3Config(PreTrainedConfig):
     ``lerobot-record`` names an SO-101's): actions clamped to the training range widened by
     ``safety_limit_margin``, and to ``safety_max_speed`` (units per second) at the control rate
     ``safety_fps``; the arm holds on non-finite state or actions, lost or frozen depth (see
-    ``robot/safety.py``). ``state_names`` and ``action_names`` are filled in from the dataset when
+    ``safety_steps.py``). ``state_names`` and ``action_names`` are filled in from the dataset when
     LeRobot builds the policy. When segmentation fails or a depth frame leaves no point in the workspace
     box, the last good mask or point cloud stands in for up to ``fault_reuse_s`` seconds (``inf``: without
-    limit), then the arm holds until the input recovers (``robot/faults.py``).
+    limit), then the arm holds until the input recovers (``faults.py``).
     """
 
     # Inputs / outputs
@@ -205,7 +208,7 @@ class AttentionDP3Config(PreTrainedConfig):
     action_names: list[str] | None = None
     mask_provenance: dict | None = None
 
-    # Rollout safety (saved into the checkpoint's processor steps; see robot/safety.py). Units are the
+    # Rollout safety (saved into the checkpoint's processor steps; see safety_steps.py). Units are the
     # dataset's (SO-101: degrees, gripper 0-100). Limits default to the training actions' range.
     rollout_safety: bool = True
     safety_joint_min: list[float] | None = None
@@ -226,10 +229,14 @@ class AttentionDP3Config(PreTrainedConfig):
     # Sample through lerobot_attention_dp3.inference's kernels, on a copy of the U-Net: convolutions as
     # GEMMs on CPU, each FiLM product once per chunk. False samples with LeRobot's stock layers, as trained.
     fast_inference: bool = True
-    # Inference precision: "float32" or "bfloat16" (halves the weight traffic that bounds CPU latency)
-    inference_dtype: str = "float32"
-    # CPU inference through pre-packed copies of the U-Net's large weights (MKL for float32, oneDNN for
-    # bfloat16): faster chunks for more memory (see BENCHMARKS.md); false keeps a single copy.
+    # Inference precision: "auto" (on a CPU with native bf16 instructions, AVX-512 BF16, AMX or Arm BF16,
+    # the first chunk times float32 and bfloat16 and keeps the faster: bf16 halves the weight traffic that
+    # bounds DP3's U-Net, but is slower for the small presets; float32 elsewhere, CUDA included),
+    # "float32" or "bfloat16". Checkpoints saved before "auto" keep the precision they saved.
+    inference_dtype: str = "auto"
+    # CPU inference may use pre-packed copies of the U-Net's large weights (MKL for float32, oneDNN for
+    # bfloat16): the first chunk times a U-Net call with and without them and keeps the faster, logged
+    # (faster on an Intel Xeon, slower on an AMD EPYC: BENCHMARKS.md); false never packs (one copy).
     cpu_packed_weights: bool = True
     # torch.compile the U-Net that samples actions (inductor with frozen weights: packed GEMMs, fused
     # element-wise kernels); training stays eager. The first chunk compiles (35-60 s at DP3's U-Net on a
@@ -339,8 +346,10 @@ class AttentionDP3Config(PreTrainedConfig):
             raise ValueError(f"dataset_depth_unit={self.dataset_depth_unit!r}: use 'mm' or 'm'.")
         if self.prediction_type not in ("sample", "epsilon"):
             raise ValueError(f"prediction_type={self.prediction_type!r}: use 'sample' (DP3) or 'epsilon'.")
-        if self.inference_dtype not in ("float32", "bfloat16"):
-            raise ValueError(f"inference_dtype={self.inference_dtype!r}: use 'float32' or 'bfloat16'.")
+        if self.inference_dtype not in INFERENCE_DTYPES:
+            raise ValueError(
+                f"inference_dtype={self.inference_dtype!r}: use one of {', '.join(INFERENCE_DTYPES)}."
+            )
         if not self.safety_fps > 0:
             raise ValueError(f"safety_fps={self.safety_fps}: give the rollout's control rate in Hz (> 0).")
         if not self.fault_reuse_s >= 0:

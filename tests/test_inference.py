@@ -1,8 +1,10 @@
 """The inference copy of the U-Net (lerobot_attention_dp3.inference): GEMM convolutions, packed weights,
 the FiLM schedule, bf16 and compiled copies, and the stock layers that train."""
 
+import logging
 import os
 import shutil
+import time
 
 import pytest
 import torch
@@ -16,6 +18,7 @@ from lerobot_attention_dp3.inference import (
     GemmInference,
     MatmulConv1d,
     MatmulConvTranspose1d,
+    cpu,
 )
 from tests.test_modeling import ACTION_DIM, batch, config
 
@@ -161,6 +164,7 @@ def test_packed_weights_follow_weight_updates_and_stay_out_of_copies(dtype):
 @pytest.mark.parametrize("dtype", packed_dtypes())
 def test_packed_and_unpacked_policies_give_the_same_actions(dtype, monkeypatch):
     monkeypatch.setattr(GemmInference, "PACK_MIN_WEIGHTS", 0)  # pack the tiny preset's layers too
+    monkeypatch.setattr(cpu, "MIN_SPEEDUP", 0.0)  # the packed path wins whatever the timing says
     name = "float32" if dtype == torch.float32 else "bfloat16"
     torch.manual_seed(0)
     packed = DP3Policy(config(DP3Config, inference_dtype=name)).eval()
@@ -355,3 +359,88 @@ def test_lerobot_rollout_compile_wrapper_leaves_the_policy_method_eager():
     policy.predict_action_chunk = torch.compile(policy.predict_action_chunk, backend=recording_backend)
     assert torch.equal(policy.predict_action_chunk(batch(), noise=noise), expected)
     assert graphs == []
+
+
+def test_auto_precision_tries_bf16_only_on_a_cpu_with_bf16_units(monkeypatch):
+    assert cpu.cpuinfo_has_bf16("processor : 0\nflags : fpu sse2 avx512f avx512_bf16 amx_tile\n")
+    assert cpu.cpuinfo_has_bf16("Features : fp asimd sve bf16 i8mm\n")
+    assert not cpu.cpuinfo_has_bf16("flags : fpu sse2 avx2 avx512f avx512bw\nmodel name : bf16 chip\n")
+    on_cpu, on_cuda = torch.device("cpu"), torch.device("cuda")
+    assert cpu.candidate_dtypes("float32", on_cpu, True) == [torch.float32]
+    assert cpu.candidate_dtypes("bfloat16", on_cuda, True) == [torch.bfloat16]
+    monkeypatch.setattr(cpu, "native_bf16_cpu", lambda: False)
+    assert cpu.candidate_dtypes("auto", on_cpu, True) == [torch.float32]
+    monkeypatch.setattr(cpu, "native_bf16_cpu", lambda: True)
+    assert cpu.candidate_dtypes("auto", on_cuda, True) == [torch.float32]
+    assert cpu.candidate_dtypes("auto", on_cpu, False) == [torch.float32]  # LeRobot's bf16 convs are slow
+    both = [torch.float32, torch.bfloat16] if torch.bfloat16 in PACKED_GEMMS else [torch.float32]
+    assert cpu.candidate_dtypes("auto", on_cpu, True) == both
+    with pytest.raises(ValueError, match=r"inference_dtype='fp16'.*auto, float32, bfloat16"):
+        cpu.candidate_dtypes("fp16", on_cpu, True)
+    with pytest.raises(ValueError, match="inference_dtype='fp16'"):
+        config(DP3Config, inference_dtype="fp16")
+
+
+def _slow_on(monkeypatch, slow):
+    """Make every GEMM convolution sleep 2 ms on the paths ``slow(dtype, packed)`` names; returns the list
+    of (dtype, packed) each call ran with."""
+    calls = []
+    real_forward = MatmulConv1d.forward
+
+    def forward(self, x):
+        path = (self.weight.dtype, self.pack_weights)
+        if slow(*path):
+            time.sleep(0.002)
+        calls.append(path)
+        return real_forward(self, x)
+
+    monkeypatch.setattr(MatmulConv1d, "forward", forward)
+    return calls
+
+
+@pytest.mark.skipif(torch.float32 not in PACKED_GEMMS, reason="no packed float32 GEMM here")
+@pytest.mark.parametrize("packed_is_faster", [True, False])
+def test_packing_is_chosen_by_timing_once_and_logged(packed_is_faster, monkeypatch, caplog):
+    monkeypatch.setattr(GemmInference, "PACK_MIN_WEIGHTS", 0)
+    policy = DP3Policy(config(DP3Config, inference_dtype="float32")).eval()
+    calls = _slow_on(monkeypatch, lambda dtype, packed: packed != packed_is_faster)
+    with caplog.at_level(logging.INFO, logger=cpu.__name__):
+        unet = inference_unet(policy)
+    layers = [m for m in unet.modules() if isinstance(m, GemmInference)]
+    assert layers and all(m.pack_weights == packed_is_faster for m in layers)
+    assert list(policy._inference_unets.paths.values()) == [(torch.float32, packed_is_faster)]
+    chosen = "float32 with pre-packed weights" if packed_is_faster else "float32 plain"
+    assert f"using {chosen}." in caplog.text and "float32 plain" in caplog.text
+    assert (torch.float32, True) in calls and (torch.float32, False) in calls  # both paths were timed
+    calls.clear()
+    with torch.no_grad():
+        next(policy.model.unet.parameters()).add_(1e-3)
+    assert inference_unet(policy) is not unet and calls == []  # a new copy is not timed again
+
+
+@pytest.mark.skipif(torch.bfloat16 not in PACKED_GEMMS, reason="no bf16 GEMM here")
+@pytest.mark.parametrize("bf16_is_faster", [True, False])
+def test_auto_precision_keeps_the_faster_dtype(bf16_is_faster, monkeypatch):
+    monkeypatch.setattr(cpu, "native_bf16_cpu", lambda: True)
+    slow_dtype = torch.float32 if bf16_is_faster else torch.bfloat16
+    _slow_on(monkeypatch, lambda dtype, packed: dtype == slow_dtype)
+    policy = DP3Policy(config(DP3Config, inference_dtype="auto")).eval()
+    unet = inference_unet(policy)
+    dtype = torch.bfloat16 if bf16_is_faster else torch.float32
+    assert {p.dtype for p in unet.parameters()} == {dtype}
+    # The tiny preset's layers are too small to pack: only the precision was timed.
+    assert list(policy._inference_unets.paths.values()) == [(dtype, False)]
+    noise = torch.randn(2, 16, ACTION_DIM)
+    assert torch.isfinite(policy.predict_action_chunk(batch(), noise=noise)).all()
+
+
+def test_nothing_is_timed_with_one_path(monkeypatch):
+    def fail(*args, **kwargs):
+        raise AssertionError("timed")
+
+    monkeypatch.setattr(cpu, "fastest_call_s", fail)
+    off = DP3Policy(config(DP3Config, inference_dtype="float32", cpu_packed_weights=False)).eval()
+    assert not any(m.pack_weights for m in inference_unet(off).modules() if isinstance(m, GemmInference))
+    small = DP3Policy(config(DP3Config, inference_dtype="float32")).eval()  # no layer large enough to pack
+    assert cpu.packable_layers(inference_unet(small)) == []
+    assert list(small._inference_unets.paths.values()) == [(torch.float32, False)]

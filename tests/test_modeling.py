@@ -20,7 +20,10 @@ N = 64
 
 def config(cls=AttentionDP3Config, **kwargs):
     calib = make_calibration(160, 120)
-    params = dict(calibration=calib.to_dict(), unet_preset="tiny", num_points=N, device="cpu")
+    # float32 sampling whatever the CPU ("auto" is bf16 on one with bf16 units): the tests compare values
+    # at float32 tolerances; test_inference.py tests "auto" itself.
+    params = dict(calibration=calib.to_dict(), unet_preset="tiny", num_points=N, device="cpu",
+                  inference_dtype="float32")
     params.update(kwargs)
     cfg = cls(**params)
     cfg.input_features = {

@@ -14,6 +14,7 @@ import torch
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalResidualBlock1d
 from torch import Tensor, nn
 
+from .cpu import candidate_dtypes, choose_path
 from .film import FiLMEncoder, FiLMScheduledUnet
 from .gemm import GemmInference, use_matmul_convs
 
@@ -94,9 +95,11 @@ class InferenceUnets:
 
     Args:
         config: the policy's config; each call reads its inference settings:
-            ``inference_dtype`` (``"float32"`` or ``"bfloat16"``), ``fast_inference`` (run the copy's
-            convolutions as GEMMs, :mod:`.gemm`, and its FiLM products once per run, :mod:`.film`; false:
-            LeRobot's stock layers), ``cpu_packed_weights`` (let the GEMM layers use pre-packed weights)
+            ``inference_dtype`` (``"auto"``: the faster of float32 and, on a CPU with bf16 units,
+            bfloat16; or ``"float32"``, ``"bfloat16"``), ``fast_inference`` (run the copy's convolutions
+            as GEMMs, :mod:`.gemm`, and its FiLM products once per run, :mod:`.film`; false: LeRobot's
+            stock layers), ``cpu_packed_weights`` (let the GEMM layers use pre-packed weights where
+            they time faster; the CPU choices are :func:`.cpu.choose_path`'s, made on the first call)
             and ``compile_model`` (compile the copy, :func:`compile_for_inference`; eager after one
             failure), and ``horizon`` and ``action_feature`` for the compile's example input.
 
@@ -110,9 +113,50 @@ class InferenceUnets:
         self.config = config
         self._cached: tuple[tuple, nn.Module] | None = None
         self.compile_failed = False
+        # The path (dtype, packed) each batch size samples with, timed once on its first copy; keyed on
+        # (batch size, device and the settings that decide it).
+        self.paths: dict[tuple, tuple[torch.dtype, bool]] = {}
 
     def __deepcopy__(self, memo):
-        return InferenceUnets(self.config)
+        copied = InferenceUnets(self.config)
+        copied.paths = dict(self.paths)
+        return copied
+
+    def _example(self, dtype: torch.dtype, device: torch.device, timesteps: list[int], batch_size: int,
+                 global_cond_dim: int) -> tuple[Tensor, Tensor, Tensor]:
+        """A U-Net input ``(sample (B, horizon, A), timestep (B,), global_cond (B, D))`` of zeros."""
+        c = self.config
+        return (
+            torch.zeros(batch_size, c.horizon, c.action_feature.shape[0], dtype=dtype, device=device),
+            torch.full((batch_size,), timesteps[0], dtype=torch.long, device=device),
+            torch.zeros(batch_size, global_cond_dim, dtype=dtype, device=device),
+        )
+
+    def path(self, unet: nn.Module, timesteps: list[int], batch_size: int, global_cond_dim: int
+             ) -> tuple[torch.dtype, bool]:
+        """The ``(dtype, packed)`` a batch of ``batch_size`` samples with: the config's precision, or on a
+        CPU the fastest candidate timed on the first call (:func:`.cpu.choose_path`) and remembered."""
+        c = self.config
+        device = next(unet.parameters()).device
+        # A compiled copy packs its own weights (compile_for_inference): only the precision is timed.
+        packing = c.cpu_packed_weights and not (c.compile_model and not self.compile_failed)
+        key = (batch_size, device, c.inference_dtype, c.fast_inference, packing)
+        if key in self.paths:
+            return self.paths[key]
+        dtypes = candidate_dtypes(c.inference_dtype, device, c.fast_inference)
+        if device.type != "cpu" or not c.fast_inference:
+            choice = (dtypes[0], False)
+        else:
+            def build(dtype):
+                copy_ = inference_copy(unet, dtype)
+                use_matmul_convs(copy_, False)
+                sample, timestep, global_cond = self._example(dtype, device, timesteps, batch_size,
+                                                              global_cond_dim)
+                return copy_, lambda: copy_(sample, timestep, global_cond=global_cond)
+
+            choice = choose_path(dtypes, build, packing)
+        self.paths[key] = choice
+        return choice
 
     def clear(self) -> None:
         """Free the cached copy (it is stale after a weight update)."""
@@ -122,24 +166,20 @@ class InferenceUnets:
         """The module to sample a batch of ``batch_size`` with, called as ``unet`` is (``global_cond``
         ``(B, global_cond_dim)``), over one run's ``timesteps`` (see :class:`~.film.FiLMScheduledUnet`)."""
         c = self.config
-        dtype = getattr(torch, c.inference_dtype)
+        device = next(unet.parameters()).device
         compile_unet = c.compile_model and not self.compile_failed
+        dtype, packed = self.path(unet, timesteps, batch_size, global_cond_dim)
         if dtype == torch.float32 and not c.fast_inference and not compile_unet:
             return unet
-        settings = (dtype, c.fast_inference, c.cpu_packed_weights, compile_unet, tuple(timesteps))
+        settings = (dtype, packed, c.fast_inference, compile_unet, tuple(timesteps))
         key = (settings, tuple((t.data_ptr(), t._version) for t in (*unet.parameters(), *unet.buffers())))
         if self._cached is None or self._cached[0] != key:
             self._cached = None  # free the stale copy first
             fast = inference_copy(unet, dtype)
+            example = self._example(dtype, device, timesteps, batch_size, global_cond_dim)
             if c.fast_inference:
-                use_matmul_convs(fast, c.cpu_packed_weights)
+                use_matmul_convs(fast, packed)
             if compile_unet:
-                device = next(unet.parameters()).device
-                example = (
-                    torch.zeros(batch_size, c.horizon, c.action_feature.shape[0], dtype=dtype, device=device),
-                    torch.zeros(batch_size, dtype=torch.long, device=device),
-                    torch.zeros(batch_size, global_cond_dim, dtype=dtype, device=device),
-                )
                 fast = compile_for_inference(fast, example)
                 if fast is None:
                     self.compile_failed = True

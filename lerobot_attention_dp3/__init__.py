@@ -14,12 +14,14 @@ from .processor_attention_dp3 import (
     make_attention_dp3_pre_post_processors,
     make_dp3_pre_post_processors,
 )
-from .robot import safety  # noqa: F401  (registers the rollout safety steps)
+from .safety_steps import AttentionDP3ActionSafetyStep, AttentionDP3ObservationGuardStep
 
 apply_dataset_query_backport()  # LeRobot 0.6.1's delta queries decode unused images; see lerobot_backports
 
 __all__ = [
+    "AttentionDP3ActionSafetyStep",
     "AttentionDP3Config",
+    "AttentionDP3ObservationGuardStep",
     "AttentionDP3ObservationProcessorStep",
     "AttentionDP3Policy",
     "CalibrationError",

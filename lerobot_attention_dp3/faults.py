@@ -7,7 +7,7 @@ and the arm keeps going; past that bound the step asks the safety channel to hol
 step then sends the measured joint positions), logs one line that says what failed, since when and
 what to check, and keeps holding until the input recovers, which it also logs.
 
-The channel is the :class:`~lerobot_attention_dp3.robot.safety.SafetyChannel` of the pipeline's
+The channel is the :class:`~lerobot_attention_dp3.safety_steps.SafetyChannel` of the pipeline's
 observation guard: the guard publishes it in the transition's complementary data under
 :data:`SAFETY_CHANNEL_KEY` on every rollout tick, and the observation step takes it out again before the
 batch reaches the policy. A pipeline without safety steps has no channel; there the steps raise past the
@@ -109,7 +109,7 @@ class StaleInput:
 
     def hold(self, tick: int, channel) -> str:
         """The arm holds on ``tick`` for this input: count it, log the first tick of each failure, ask
-        ``channel`` (the guard's :class:`~lerobot_attention_dp3.robot.safety.SafetyChannel`, or None) to
+        ``channel`` (the guard's :class:`~lerobot_attention_dp3.safety_steps.SafetyChannel`, or None) to
         hold, and return the reason."""
         self.held += 1
         reason = (

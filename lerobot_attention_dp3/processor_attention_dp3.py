@@ -40,10 +40,11 @@ from .configuration_attention_dp3 import (
     AttentionDP3Config,
     camera_keys,
 )
+from .faults import NO_SAFETY_STEPS, SAFETY_CHANNEL_KEY, StaleInput, reuse_ticks, safety_channel
 from .perception import geometry
 from .perception.calibration import CameraCalibration
 from .perception.segmentation import SegmentationError
-from .robot.faults import NO_SAFETY_STEPS, SAFETY_CHANNEL_KEY, StaleInput, reuse_ticks, safety_channel
+from .safety_steps import make_safety_steps
 
 logger = logging.getLogger(__name__)
 
@@ -92,7 +93,7 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
     that carry an action). At rollout the previous frame's output is reused for that batch element
     (counted in ``empty_frames``) for up to ``fault_reuse_s`` seconds at the control rate ``fps``; past
     that the arm holds through the pipeline's safety steps until a frame has points again (without
-    safety steps the step raises), see :mod:`lerobot_attention_dp3.robot.faults`. A first frame with no
+    safety steps the step raises), see :mod:`lerobot_attention_dp3.faults`. A first frame with no
     point raises, and so does a first rollout frame whose median depth, read in the calibration's
     ``depth.unit_m``, is implausibly near or far for this camera and workspace box (a depth unit of
     another camera model).
@@ -442,7 +443,7 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
 
     def _take_safety_channel(self):
         """The guard's safety channel of this tick, removed from the transition so the batch never
-        carries it (see :mod:`lerobot_attention_dp3.robot.faults`)."""
+        carries it (see :mod:`lerobot_attention_dp3.faults`)."""
         channel = safety_channel(self._current_transition)
         complementary = self._current_transition.get(TransitionKey.COMPLEMENTARY_DATA)
         if complementary and SAFETY_CHANNEL_KEY in complementary:
@@ -550,7 +551,7 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
     ``--policy.n_action_steps`` and real-time chunking (every call segments); before the policy's first
     call the saved ``n_obs_steps`` and ``n_action_steps`` stand in.
 
-    Faults at rollout (:mod:`lerobot_attention_dp3.robot.faults`): when the segmenter finds no target in
+    Faults at rollout (:mod:`lerobot_attention_dp3.faults`): when the segmenter finds no target in
     an image (counted in ``failures``) or raises (``errors``), the last good mask stands in for up to
     ``fault_reuse_s`` seconds at the control rate ``fps``; past that (at once while no mask was ever
     found) the arm holds through the pipeline's safety steps until a mask is found again (while
@@ -774,7 +775,6 @@ def make_attention_dp3_pre_post_processors(
     # dataset's feature names say so, not the shapes (a 6-d end-effector action has a 6-d state too).
     guard, action_safety = None, None
     if config.rollout_safety and config.commands_joint_positions:
-        from .robot.safety import make_safety_steps
 
         guard, action_safety = make_safety_steps(config, dataset_stats)
     elif config.rollout_safety and dataset_stats is not None and config.action_names is None:

@@ -21,7 +21,8 @@ import numpy as np
 
 from lerobot_attention_dp3.perception.calibration import CameraCalibration, CameraIntrinsics
 from lerobot_attention_dp3.robot.configure import configure_checkpoint
-from lerobot_attention_dp3.robot.safety import ACTION_STEP, add_safety_to_checkpoint
+from lerobot_attention_dp3.robot.safety import add_safety_to_checkpoint
+from lerobot_attention_dp3.safety_steps import ACTION_STEP
 from lerobot_attention_dp3.tools.synthetic import TASK, Scene, make_calibration, render
 
 MOTORS = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper"]

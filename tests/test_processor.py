@@ -6,13 +6,13 @@ import torch
 from lerobot.processor import PolicyProcessorPipeline, TransitionKey
 
 from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
+from lerobot_attention_dp3.faults import SAFETY_CHANNEL_KEY
 from lerobot_attention_dp3.perception.segmentation import SegmentationError, Segmenter
 from lerobot_attention_dp3.processor_attention_dp3 import (
     AttentionDP3ObservationProcessorStep,
     EmptyPointCloudError,
 )
-from lerobot_attention_dp3.robot.faults import SAFETY_CHANNEL_KEY
-from lerobot_attention_dp3.robot.safety import SafetyChannel
+from lerobot_attention_dp3.safety_steps import SafetyChannel
 from lerobot_attention_dp3.tools.synthetic import CUBE_SIZE, Scene, make_calibration, render
 
 DEPTH = "observation.images.front_depth"

@@ -22,7 +22,7 @@ import pytest
 from safetensors.torch import load_file
 
 import lerobot_attention_dp3  # noqa: F401  (registers the policy and its steps)
-from lerobot_attention_dp3.robot.safety import ACTION_STEP, GUARD_STEP
+from lerobot_attention_dp3.safety_steps import ACTION_STEP, GUARD_STEP
 from tests.fake_so101 import (
     MOTORS,
     TASK,

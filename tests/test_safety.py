@@ -7,7 +7,7 @@ import torch
 
 from lerobot_attention_dp3 import AttentionDP3Config
 from lerobot_attention_dp3.processor_attention_dp3 import make_attention_dp3_pre_post_processors
-from lerobot_attention_dp3.robot.safety import (
+from lerobot_attention_dp3.safety_steps import (
     AttentionDP3ActionSafetyStep,
     AttentionDP3ObservationGuardStep,
     limits_from_stats,
@@ -148,7 +148,7 @@ def test_a_hold_logs_one_line_when_it_starts_and_one_when_it_ends(caplog):
         guard._current_transition = {}
         guard.observation({"observation.state": state, "observation.images.front_depth": depth})
 
-    with caplog.at_level("WARNING", logger="lerobot_attention_dp3.robot.safety"):
+    with caplog.at_level("WARNING", logger="lerobot_attention_dp3.safety_steps"):
         for _ in range(6):  # the 4th, 5th and 6th copies of one frame are stale
             tick(500)
         tick(501)

@@ -49,6 +49,7 @@ from ..processor_attention_dp3 import (
     observation_step_config,
     segmentation_step_config,
 )
+from ..safety_steps import ACTION_STEP, GUARD_STEP, make_safety_steps
 
 OBSERVATION_STEP = "attention_dp3_observation_processor"
 SEGMENTATION_STEP = "attention_dp3_segmentation_processor"
@@ -159,7 +160,7 @@ def write_checkpoint(
 
     The segmentation and observation steps of ``policy_preprocessor.json`` are rebuilt from ``config``
     with the processor factory's own functions; with ``safety``, so are the two rollout safety steps
-    (:func:`~lerobot_attention_dp3.robot.safety.make_safety_steps`, with the action range from the
+    (:func:`~lerobot_attention_dp3.safety_steps.make_safety_steps`, with the action range from the
     checkpoint's unnormalizer statistics). Everything else in the pipelines is kept. Writes in place, or
     into a copy at ``output`` (which must not exist). Returns the folder written.
     """
@@ -200,7 +201,6 @@ def write_checkpoint(
 
 def _derive_safety_steps(checkpoint: Path, config: AttentionDP3Config, pre: dict, post: dict) -> None:
     """Replace (or insert) the guard and the action safety step in the pipelines ``pre`` / ``post``."""
-    from .safety import ACTION_STEP, GUARD_STEP, make_safety_steps
 
     unnormalizer = next(
         (s for s in post["steps"] if s.get("registry_name") == "unnormalizer_processor"), None

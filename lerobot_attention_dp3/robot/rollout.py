@@ -6,7 +6,7 @@ built by LeRobot's ``build_rollout_context`` and two thin wrappers are put aroun
 - :class:`HoldingRobot` around the robot: when ``get_observation`` raises (a camera frame older than
   500 ms, a dead camera thread), the motors are read alone and the last observation is returned with
   those positions and an all-zero depth frame, which the checkpoint's ``attention_dp3_observation_guard``
-  treats as a lost frame: the arm holds (see :mod:`lerobot_attention_dp3.robot.safety`).
+  treats as a lost frame: the arm holds (see :mod:`lerobot_attention_dp3.safety_steps`).
 - :class:`HoldingInferenceEngine` around the sync inference engine: when preprocessing, the policy or
   the postprocessor raises, the command for that tick is the measured joint position of the frame
   (the arm holds) and the policy and its processors are reset, so the next good tick samples a fresh

@@ -152,7 +152,7 @@ class SimulatedArmPolicy(LeRobotPolicy):
     limits, its control rate (10 Hz) and :data:`SIMULATED_ARM_MAX_SPEED`, with the frozen-stream checks
     off (a simulated scene at rest renders byte-identical frames). The preprocessor then sees every
     control tick, so a missed mask or an empty cloud takes the robot's fault path
-    (:mod:`lerobot_attention_dp3.robot.faults`): the last good one stands in for ``fault_reuse_s``, then
+    (:mod:`lerobot_attention_dp3.faults`): the last good one stands in for ``fault_reuse_s``, then
     the arm holds at its measured joint positions until the input recovers.
 
     The camera is rendered on the ticks whose observation the policy consumes, and on every tick while a

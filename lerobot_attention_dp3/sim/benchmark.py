@@ -92,10 +92,6 @@ def _last_step(run: Path) -> int:
     return json.loads(state.read_text())["step"] if state.is_file() else 0
 
 
-def target_points(variant: str) -> float:
-    return 0.25 if variant == "attn_target_points" else 0.0
-
-
 def train(variant: str, dataset: Path, run: Path, args: argparse.Namespace) -> Path:
     """Train one variant with lerobot-train (resuming an interrupted run); returns its pretrained_model."""
     checkpoint = run / "checkpoints" / "last" / "pretrained_model"
@@ -118,7 +114,6 @@ def train(variant: str, dataset: Path, run: Path, args: argparse.Namespace) -> P
             f"--policy.unet_preset={args.unet_preset}",
             f"--policy.num_points={args.num_points}",
             f"--policy.n_obs_steps={args.n_obs_steps}",
-            f"--policy.target_points={target_points(variant)}",
             f"--policy.scheduler_warmup_steps={min(500, args.steps // 10)}",
             "--policy.rollout_safety=false",
             "--policy.push_to_hub=false",

@@ -39,6 +39,7 @@ import torch
 from lerobot.policies.utils import prepare_observation_for_inference
 from tqdm import tqdm
 
+from lerobot_attention_dp3.chunk_schedule import chunk_schedule
 from lerobot_attention_dp3.perception.calibration import CameraCalibration
 from lerobot_attention_dp3.processor_attention_dp3 import observation_is_consumed
 from lerobot_attention_dp3.robot.configure import (
@@ -155,7 +156,8 @@ class SimulatedArmPolicy(LeRobotPolicy):
     (:mod:`lerobot_attention_dp3.faults`): the last good one stands in for ``fault_reuse_s``, then
     the arm holds at its measured joint positions until the input recovers.
 
-    The camera is rendered on the ticks whose observation the policy consumes, and on every tick while a
+    The camera is rendered on the ticks whose observation the policy says it reads next
+    (:mod:`lerobot_attention_dp3.chunk_schedule`), and on every tick while a
     perception input is failing (the segmentation step then reads each tick's mask, as it re-segments
     each tick on the arm); the other ticks hand the preprocessor the last rendered images with the
     current joint state.
@@ -199,7 +201,9 @@ class SimulatedArmPolicy(LeRobotPolicy):
         self._calibration = calibration
 
     def needs_observation(self, step: int) -> bool:
-        return self._raw is None or observation_is_consumed(step, self._n_obs, self._n_act) or self._failing()
+        # The ticks the policy said it reads (chunk_schedule), the ones its segmentation step segments.
+        reads = chunk_schedule(self.policy.config.camera).next_read
+        return self._raw is None or reads is not False or self._failing()
 
     def _failing(self) -> bool:
         """Whether a perception input (mask or point cloud) is failing: then every tick is rendered."""

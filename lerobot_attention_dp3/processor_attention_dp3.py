@@ -625,6 +625,8 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
         self._mask: Tensor | None = None
         self._good: Tensor | None = None
         self.mask_fault.recover(0)
+        if self._segmenter is not None:
+            self._segmenter.reset()  # a tracking segmenter detects again in a new episode
         chunk_schedule(self.camera).reset()  # a new episode: the policy speaks again after its first call
 
     def _prompts(self, count: int) -> list[str]:

@@ -256,6 +256,16 @@ def test_segmentation_runs_only_on_the_ticks_the_policy_consumes(frame):
     assert len(calls) == 6
 
 
+def test_a_new_episode_resets_the_segmenter(frame):
+    """The step's reset (a new episode) resets its segmenter, so a tracking one detects again."""
+    step = segmentation_step(mask_source="none")
+    resets = []
+    step._segmenter.reset = lambda: resets.append(1)
+    run(step, rgb_obs(frame))
+    step.reset()
+    assert resets == [1]
+
+
 def test_segmentation_follows_the_policys_cadence_not_the_saved_one(frame):
     """A rollout with --policy.n_action_steps=4 on a checkpoint saved with 8: the policy says which ticks it
     reads, so the step segments those (chunks at 0, 4, 8, 12 from ticks (0, 0), (3, 4), (7, 8), (11, 12)).

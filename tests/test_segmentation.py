@@ -16,7 +16,9 @@ from lerobot_attention_dp3.perception.segmentation import (
     SegmentationError,
     SegmenterConfigError,
     as_bool_masks,
+    grow_box,
     make_segmenter,
+    mask_box,
     masks_to_dataset_images,
 )
 from tests.tiny_segmenters import save_tiny_grounded_sam2
@@ -273,3 +275,62 @@ def test_grounded_sam2_autocast_dtype(tiny_models, dtype):
     assert masks.shape == (2, 96, 128) and segmenter.errors == 0, segmenter.last_error
     with pytest.raises(SegmenterConfigError, match="dtype must be one of"):
         GroundedSam2Segmenter(str(detector), str(sam), local_files_only=True, dtype="int8")
+
+
+def test_mask_box_and_grow_box_by_hand():
+    mask = np.zeros((10, 20), bool)
+    mask[2:5, 3:9] = True  # rows 2-4, columns 3-8
+    np.testing.assert_array_equal(mask_box(mask), [3, 2, 9, 5])
+    assert mask_box(np.zeros((4, 4), bool)) is None
+    # 6 x 3 box grown by 0.5 of its size: 3 and 1.5 pixels on each side, clipped to the 20 x 10 image.
+    np.testing.assert_allclose(grow_box(np.array([3, 2, 9, 5]), 0.5, 20, 10), [0, 0.5, 12, 6.5])
+
+
+def test_tracking_detects_every_nth_call_and_again_when_the_track_is_lost(tiny_models, monkeypatch):
+    """With redetect_every=3 the detector runs on calls 0, 3, 6; between, SAM 2 is prompted with each
+    image's last mask box grown by track_margin; an image whose tracked mask is empty is detected again
+    in the same call, and reset() starts over."""
+    detector, sam = tiny_models
+    segmenter = GroundedSam2Segmenter(str(detector), str(sam), local_files_only=True, device="cpu",
+                                      box_threshold=0.0, redetect_every=3, track_margin=0.5)
+    assert segmenter.config["redetect_every"] == 3 and segmenter.config["track_margin"] == 0.5
+    height, width = 40, 60
+    detected, prompted = [], []
+    lose = set()  # (call, image) pairs whose tracked mask comes back empty
+
+    def detect(frames, prompts):
+        detected.append((calls[0], len(frames)))
+        return [(np.array([10, 10, 20, 16], np.float32), 0.9) for _ in frames]
+
+    def segment_boxes(frames, boxes):
+        prompted.append((calls[0], [b.tolist() for b in boxes]))
+        masks = np.zeros((len(frames), height, width), bool)
+        for i, (x0, y0, x1, y1) in enumerate(boxes):
+            masks[i, int(y0) + 1 : int(y1) - 1, int(x0) + 1 : int(x1) - 1] = True  # 1 px inside the box
+        for call, image in lose:
+            if call == calls[0] and len(frames) == 2:
+                masks[image] = False
+        return masks
+
+    monkeypatch.setattr(segmenter, "detect", detect)
+    monkeypatch.setattr(segmenter, "segment_boxes", segment_boxes)
+    frames = np.zeros((2, height, width, 3), np.uint8)
+    calls = [0]
+    for call in range(7):
+        calls[0] = call
+        if call == 4:
+            lose.add((4, 1))  # image 1 loses its track on call 4
+        masks = segmenter.segment(frames, ["red cube"])
+        assert masks.any(axis=(1, 2)).all()
+    assert detected == [(0, 2), (3, 2), (4, 1), (6, 2)]
+    assert segmenter.detections == 2 + 2 + 1 + 2
+    # Call 1 tracks the mask of call 0: box 11..19 x 11..15 grown by half its size (4 and 2 px a side).
+    assert prompted[1] == (1, [[7.0, 9.0, 23.0, 17.0]] * 2)
+    segmenter.reset()
+    calls[0] = 7
+    segmenter.segment(frames, ["red cube"])
+    assert detected[-1] == (7, 2)  # a new episode detects again
+    segmenter.segment(frames[:1], ["red cube"])
+    assert detected[-1] == (7, 1)  # so does a new batch size
+    with pytest.raises(SegmenterConfigError, match="redetect_every must be a whole number"):
+        GroundedSam2Segmenter(str(detector), str(sam), local_files_only=True, redetect_every=0)

@@ -193,6 +193,9 @@ class Segmenter(ABC):
         """JSON-serialisable settings that determine the masks (recorded by the annotation command)."""
         return {"kind": self.kind}
 
+    def reset(self) -> None:  # noqa: B027 (a hook: stateless segmenters keep nothing to forget)
+        """Forget what earlier images left behind (a new episode)."""
+
     def segment(
         self,
         images: np.ndarray | torch.Tensor,
@@ -467,7 +470,19 @@ class GroundedSam2Segmenter(Segmenter):
             (weights stay float32).
         box_threshold: minimum Grounding DINO box score (max sigmoid over the prompt's tokens) in [0, 1].
         mask_threshold: SAM 2 mask logit above which a pixel is target.
+        redetect_every: Grounding DINO runs on every ``redetect_every``-th call (1: every call, the
+            default). In between, each image of the batch is *tracked*: SAM 2 alone is prompted with
+            the box of that image's last mask, grown by ``track_margin`` of its size on each side, and an
+            image whose tracked mask comes back empty is detected again in the same call. The detector
+            is most of the cost (17.1 of 18.3 s a frame at the real models' size on a 2-core CPU,
+            BENCHMARKS.md), so tracking cuts the mean cost per call towards SAM 2's. :meth:`reset`
+            (a new episode) and a change of prompts or batch size detect again.
+        track_margin: share of the last mask's box size added on each side of the tracked box, in
+            [0, 1]; the target may move this much between two calls.
         warn_interval_s: see :class:`Segmenter`.
+
+    Attributes:
+        detections: images the detector has run on (``images`` minus the tracked ones).
 
     Prompts are lower-cased and end with a period, as Grounding DINO expects ("red cube."); give a
     short noun phrase for the target rather than a whole task sentence for best results.
@@ -491,6 +506,8 @@ class GroundedSam2Segmenter(Segmenter):
         dtype: str = "float32",
         box_threshold: float = 0.35,
         mask_threshold: float = 0.0,
+        redetect_every: int = 1,
+        track_margin: float = 0.1,
         warn_interval_s: float = 30.0,
     ):
         super().__init__(warn_interval_s)
@@ -498,6 +515,18 @@ class GroundedSam2Segmenter(Segmenter):
             raise SegmenterConfigError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
         if not 0.0 <= box_threshold <= 1.0:
             raise SegmenterConfigError(f"box_threshold must be in [0, 1], got {box_threshold}")
+        if isinstance(redetect_every, bool) or not isinstance(redetect_every, int) or redetect_every < 1:
+            raise SegmenterConfigError(
+                f"redetect_every must be a whole number of calls >= 1 (1: detect every call), got "
+                f"{redetect_every!r}"
+            )
+        if not 0.0 <= track_margin <= 1.0:
+            raise SegmenterConfigError(f"track_margin must be in [0, 1], got {track_margin}")
+        self.redetect_every, self.track_margin = redetect_every, float(track_margin)
+        self.detections = 0
+        self._tracks: list[np.ndarray | None] | None = None  # each image's last mask box (xyxy)
+        self._track_prompts: list[str] | None = None
+        self._calls_since_detect = 0
         try:
             from transformers import (
                 GroundingDinoForObjectDetection,
@@ -549,7 +578,13 @@ class GroundedSam2Segmenter(Segmenter):
             "dtype": self.dtype,
             "box_threshold": self.box_threshold,
             "mask_threshold": self.mask_threshold,
+            "redetect_every": self.redetect_every,
+            "track_margin": self.track_margin,
         }
+
+    def reset(self) -> None:
+        """Drop the tracks: the next call detects."""
+        self._tracks, self._track_prompts, self._calls_since_detect = None, None, 0
 
     @staticmethod
     def _grounding_text(prompt: str) -> str:
@@ -614,10 +649,32 @@ class GroundedSam2Segmenter(Segmenter):
 
     def _segment(self, frames, prompts, given_masks):
         masks = np.zeros(frames.shape[:3], dtype=bool)
-        detections = self.detect(frames, prompts)
-        found = [i for i, detection in enumerate(detections) if detection is not None]
-        if found:
-            masks[found] = self.segment_boxes(frames[found], [detections[i][0] for i in found])
+        due = (
+            self._tracks is None or len(self._tracks) != len(frames) or self._track_prompts != prompts
+            or self._calls_since_detect % self.redetect_every == 0
+        )
+        if due:
+            self._calls_since_detect = 0
+            to_detect = list(range(len(frames)))
+        else:
+            tracked = [i for i, box in enumerate(self._tracks) if box is not None]
+            if tracked:
+                height, width = frames.shape[1:3]
+                boxes = [grow_box(self._tracks[i], self.track_margin, width, height) for i in tracked]
+                masks[tracked] = self.segment_boxes(frames[tracked], boxes)
+            to_detect = [i for i in range(len(frames)) if not masks[i].any()]  # no track, or lost it
+        if to_detect:
+            self.detections += len(to_detect)
+            detections = self.detect(frames[to_detect], [prompts[i] for i in to_detect])
+            found = [(i, d[0]) for i, d in zip(to_detect, detections, strict=True) if d is not None]
+            if found:
+                masks[[i for i, _ in found]] = self.segment_boxes(
+                    frames[[i for i, _ in found]], [box for _, box in found]
+                )
+        if self.redetect_every > 1:
+            self._tracks = [mask_box(mask) for mask in masks]
+            self._track_prompts = list(prompts)
+            self._calls_since_detect += 1
         return masks
 
     def segment_boxes(self, frames: np.ndarray, boxes: list[np.ndarray]) -> np.ndarray:
@@ -644,6 +701,26 @@ class GroundedSam2Segmenter(Segmenter):
         for i, mask in enumerate(full):
             masks[i] = mask[0, 0].cpu().numpy()
         return masks
+
+
+def mask_box(mask: np.ndarray) -> np.ndarray | None:
+    """The tight xyxy pixel box ``(4,)`` float32 of an ``(H, W)`` bool mask (``x1, y1`` exclusive), or
+    None when the mask is empty."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return None
+    return np.array([cols[0], rows[0], cols[-1] + 1, rows[-1] + 1], dtype=np.float32)
+
+
+def grow_box(box: np.ndarray, margin: float, width: int, height: int) -> np.ndarray:
+    """An xyxy pixel box grown by ``margin`` of its width and height on each side, clipped to a
+    ``width`` x ``height`` image: ``(4,)`` float32."""
+    x0, y0, x1, y1 = (float(v) for v in box)
+    dx, dy = margin * (x1 - x0), margin * (y1 - y0)
+    return np.array(
+        [max(0.0, x0 - dx), max(0.0, y0 - dy), min(float(width), x1 + dx), min(float(height), y1 + dy)],
+        dtype=np.float32,
+    )
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -43,7 +43,7 @@ from .configuration_attention_dp3 import (
 from .faults import NO_SAFETY_STEPS, SAFETY_CHANNEL_KEY, StaleInput, reuse_ticks, safety_channel
 from .perception import geometry
 from .perception.calibration import CameraCalibration
-from .perception.segmentation import SegmentationError
+from .perception.segmentation import SegmentationError, make_segmenter
 from .safety_steps import make_safety_steps
 
 logger = logging.getLogger(__name__)
@@ -581,8 +581,6 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
         self.mask_key = camera_keys(self.camera).mask
         self._segmenter = None
         if self.mask_source != "observation":
-            from .perception.segmentation import make_segmenter
-
             self._segmenter = make_segmenter(self.mask_source, **self.segmenter)
         self.mask_fault = StaleInput(
             "target mask",

@@ -66,7 +66,7 @@ def measure(policy_type: str, preset: str, variant: str, device: str, repeats: i
     torch.manual_seed(0)
     dtype_name, _, path = variant.partition("-")
     if path == "packed":  # the packed path wins the first chunk's timing whatever it measures
-        cpu.MIN_SPEEDUP = 0.0
+        cpu.MIN_PACKING_SPEEDUP = 0.0
     policy = policy_cls(config(
         cfg_cls, unet_preset=preset, inference_dtype=dtype_name, num_points=1024, device=device,
         cpu_packed_weights=path != "single", compile_model=path == "compiled",

@@ -50,7 +50,7 @@ def camera_keys(camera: str) -> CameraKeys:
     return CameraKeys(rgb=rgb, depth=f"{rgb}_depth", mask=f"{rgb}_mask")
 FUSIONS = ("late", "shared", "early")
 FIELD_ENCODERS = ("scalar", "geometric", "gated")
-# "auto": the faster of float32 and, on a CPU with native bf16 instructions, bfloat16
+# "auto": float32, or bfloat16 where it times clearly faster on a CPU with native bf16 instructions
 # (lerobot_attention_dp3.inference.cpu.candidate_dtypes).
 INFERENCE_DTYPES = ("auto", "float32", "bfloat16")
 UNET_PRESETS = {
@@ -230,8 +230,9 @@ class AttentionDP3Config(PreTrainedConfig):
     # GEMMs on CPU, each FiLM product once per chunk. False samples with LeRobot's stock layers, as trained.
     fast_inference: bool = True
     # Inference precision: "auto" (on a CPU with native bf16 instructions, AVX-512 BF16, AMX or Arm BF16,
-    # the first chunk times float32 and bfloat16 and keeps the faster: bf16 halves the weight traffic that
-    # bounds DP3's U-Net, but is slower for the small presets; float32 elsewhere, CUDA included),
+    # the first chunk times float32 and bfloat16 and takes bf16 where it is 1.5x faster: it halves the
+    # weight traffic that bounds DP3's U-Net, but gains little for the small presets; float32 elsewhere,
+    # CUDA included),
     # "float32" or "bfloat16". Checkpoints saved before "auto" keep the precision they saved.
     inference_dtype: str = "auto"
     # CPU inference may use pre-packed copies of the U-Net's large weights (MKL for float32, oneDNN for

@@ -55,6 +55,7 @@ def make_robot_checkpoint(
         "--policy.type=attention_dp3", f"--policy.calibration_file={dataset / 'calibration.json'}",
         "--policy.workspace_min=[0.0,-0.3,0.002]", "--policy.workspace_max=[0.45,0.3,0.3]",
         "--policy.unet_preset=tiny", "--policy.num_points=256", "--policy.num_inference_steps=4",
+        "--policy.inference_dtype=float32",  # one precision, nothing timed on the first chunk
         "--dataset.repo_id=local/synthetic_rgbd", f"--dataset.root={dataset}",
         "--policy.push_to_hub=false", "--policy.device=cpu", f"--output_dir={run}", "--steps=2",
         "--batch_size=4", "--num_workers=0", "--save_freq=2",

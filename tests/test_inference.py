@@ -4,7 +4,6 @@ the FiLM schedule, bf16 and compiled copies, and the stock layers that train."""
 import logging
 import os
 import shutil
-import time
 
 import pytest
 import torch
@@ -164,7 +163,7 @@ def test_packed_weights_follow_weight_updates_and_stay_out_of_copies(dtype):
 @pytest.mark.parametrize("dtype", packed_dtypes())
 def test_packed_and_unpacked_policies_give_the_same_actions(dtype, monkeypatch):
     monkeypatch.setattr(GemmInference, "PACK_MIN_WEIGHTS", 0)  # pack the tiny preset's layers too
-    monkeypatch.setattr(cpu, "MIN_SPEEDUP", 0.0)  # the packed path wins whatever the timing says
+    monkeypatch.setattr(cpu, "MIN_PACKING_SPEEDUP", 0.0)  # the packed path wins whatever the timing says
     name = "float32" if dtype == torch.float32 else "bfloat16"
     torch.manual_seed(0)
     packed = DP3Policy(config(DP3Config, inference_dtype=name)).eval()
@@ -381,21 +380,26 @@ def test_auto_precision_tries_bf16_only_on_a_cpu_with_bf16_units(monkeypatch):
         config(DP3Config, inference_dtype="fp16")
 
 
-def _slow_on(monkeypatch, slow):
-    """Make every GEMM convolution sleep 2 ms on the paths ``slow(dtype, packed)`` names; returns the list
-    of (dtype, packed) each call ran with."""
-    calls = []
+def _timed_by_path(monkeypatch, seconds):
+    """Make choose_path's timing deterministic: a timed call "takes" ``seconds(dtype, packed)``, read off
+    the GEMM convolutions it ran through. Returns the list of the (dtype, packed) paths timed."""
+    timed, ran = [], []
     real_forward = MatmulConv1d.forward
 
     def forward(self, x):
-        path = (self.weight.dtype, self.pack_weights)
-        if slow(*path):
-            time.sleep(0.002)
-        calls.append(path)
+        ran.append((self.weight.dtype, self.pack_weights))
         return real_forward(self, x)
 
+    def fastest_call_s(call, repeats=3):
+        ran.clear()
+        with torch.no_grad():
+            call()
+        timed.append(ran[0])
+        return seconds(*ran[0])
+
     monkeypatch.setattr(MatmulConv1d, "forward", forward)
-    return calls
+    monkeypatch.setattr(cpu, "fastest_call_s", fastest_call_s)
+    return timed
 
 
 @pytest.mark.skipif(torch.float32 not in PACKED_GEMMS, reason="no packed float32 GEMM here")
@@ -403,33 +407,40 @@ def _slow_on(monkeypatch, slow):
 def test_packing_is_chosen_by_timing_once_and_logged(packed_is_faster, monkeypatch, caplog):
     monkeypatch.setattr(GemmInference, "PACK_MIN_WEIGHTS", 0)
     policy = DP3Policy(config(DP3Config, inference_dtype="float32")).eval()
-    calls = _slow_on(monkeypatch, lambda dtype, packed: packed != packed_is_faster)
+    timed = _timed_by_path(monkeypatch, lambda dtype, packed: 0.5 if packed == packed_is_faster else 1.0)
     with caplog.at_level(logging.INFO, logger=cpu.__name__):
         unet = inference_unet(policy)
+    assert timed == [(torch.float32, False), (torch.float32, True)]  # both paths, plain first
     layers = [m for m in unet.modules() if isinstance(m, GemmInference)]
     assert layers and all(m.pack_weights == packed_is_faster for m in layers)
     assert list(policy._inference_unets.paths.values()) == [(torch.float32, packed_is_faster)]
     chosen = "float32 with pre-packed weights" if packed_is_faster else "float32 plain"
-    assert f"using {chosen}." in caplog.text and "float32 plain" in caplog.text
-    assert (torch.float32, True) in calls and (torch.float32, False) in calls  # both paths were timed
-    calls.clear()
+    plain_ms, packed_ms = (1000.0, 500.0) if packed_is_faster else (500.0, 1000.0)
+    assert (f"float32 plain {plain_ms} ms, float32 with pre-packed weights {packed_ms} ms; using {chosen}."
+            in caplog.text)
     with torch.no_grad():
         next(policy.model.unet.parameters()).add_(1e-3)
-    assert inference_unet(policy) is not unet and calls == []  # a new copy is not timed again
+    assert inference_unet(policy) is not unet and len(timed) == 2  # a new copy is not timed again
+    noise = torch.randn(2, 16, ACTION_DIM)
+    assert torch.isfinite(policy.predict_action_chunk(batch(), noise=noise)).all()
 
 
 @pytest.mark.skipif(torch.bfloat16 not in PACKED_GEMMS, reason="no bf16 GEMM here")
-@pytest.mark.parametrize("bf16_is_faster", [True, False])
-def test_auto_precision_keeps_the_faster_dtype(bf16_is_faster, monkeypatch):
+@pytest.mark.parametrize(("float32_s", "bfloat16_s", "chosen"), [
+    (1.0, 0.5, torch.bfloat16),  # 2x faster: bf16
+    (0.5, 1.0, torch.float32),  # slower: float32
+    (1.0, 0.8, torch.float32),  # 1.25x faster, under MIN_BF16_SPEEDUP: float32 stays
+])
+def test_auto_precision_takes_bf16_only_when_clearly_faster(float32_s, bfloat16_s, chosen, monkeypatch):
     monkeypatch.setattr(cpu, "native_bf16_cpu", lambda: True)
-    slow_dtype = torch.float32 if bf16_is_faster else torch.bfloat16
-    _slow_on(monkeypatch, lambda dtype, packed: dtype == slow_dtype)
+    seconds = {torch.float32: float32_s, torch.bfloat16: bfloat16_s}
+    timed = _timed_by_path(monkeypatch, lambda dtype, packed: seconds[dtype])
     policy = DP3Policy(config(DP3Config, inference_dtype="auto")).eval()
     unet = inference_unet(policy)
-    dtype = torch.bfloat16 if bf16_is_faster else torch.float32
-    assert {p.dtype for p in unet.parameters()} == {dtype}
-    # The tiny preset's layers are too small to pack: only the precision was timed.
-    assert list(policy._inference_unets.paths.values()) == [(dtype, False)]
+    # The tiny preset's layers are too small to pack: one plain timing per precision.
+    assert timed == [(torch.float32, False), (torch.bfloat16, False)]
+    assert {p.dtype for p in unet.parameters()} == {chosen}
+    assert list(policy._inference_unets.paths.values()) == [(chosen, False)]
     noise = torch.randn(2, 16, ACTION_DIM)
     assert torch.isfinite(policy.predict_action_chunk(batch(), noise=noise)).all()
 

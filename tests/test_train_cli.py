@@ -161,6 +161,9 @@ def train_args(
         f"--policy.workspace_min=[{','.join(map(str, WORKSPACE_MIN))}]",
         f"--policy.workspace_max=[{','.join(map(str, WORKSPACE_MAX))}]",
         "--policy.unet_preset=tiny",
+        # One precision in every process: "auto" may time float32 and bf16 differently in two processes
+        # on a CPU with bf16 units, and the tests compare their actions at float32 tolerances.
+        "--policy.inference_dtype=float32",
         f"--policy.num_points={NUM_POINTS}",
         f"--dataset.repo_id={REPO_ID}",
         f"--dataset.root={dataset}",

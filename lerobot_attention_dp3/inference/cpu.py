@@ -36,10 +36,14 @@ logger = logging.getLogger(__name__)
 # FEAT_BF16 (listed as "bf16" under "Features").
 _BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16", "bf16"})
 
-# A path must beat the one before it in the candidates' order (float32 before bfloat16, plain before
-# packed) by this factor to be kept: packing costs about the weights' size again in memory, bf16 moves
-# the actions by up to 0.01 (normalised), and two timings on a busy CPU differ by a few per cent anyway.
-MIN_SPEEDUP = 1.05
+# Pre-packed weights are kept when they make the call this factor faster than the plain product: they
+# cost about the weights' size again in memory, and two timings on a busy CPU differ by a few per cent.
+MIN_PACKING_SPEEDUP = 1.05
+# bfloat16 replaces float32 only when its fastest path is this factor faster than float32's. A change of
+# precision moves the actions (by up to 0.01 normalised at DP3's U-Net), so it is made only where it pays
+# clearly and the same way on every run: bf16 was 4.5-5x faster at DP3's U-Net on an AMD EPYC with
+# AVX-512 BF16, and 1.0-1.4x at the small preset, where timing noise alone could flip a closer rule.
+MIN_BF16_SPEEDUP = 1.5
 
 
 def cpuinfo_has_bf16(cpuinfo: str) -> bool:
@@ -127,28 +131,36 @@ def choose_path(
     """Time one U-Net call for each candidate path and return the fastest ``(dtype, packed)``.
 
     Args:
-        dtypes: precisions to try, the default first (:func:`candidate_dtypes`).
+        dtypes: precisions to try, float32 first (:func:`candidate_dtypes`).
         build: makes, for a dtype, an inference copy whose convolutions are GEMM layers (packing off) and
             a function that calls it once on an example input.
         allow_packing: also time each copy with pre-packed weights (``cpu_packed_weights``).
         repeats: timed calls per path (plus one warm-up).
 
-    A path replaces the fastest so far only when it is :data:`MIN_SPEEDUP` times faster. With one
+    Within a dtype, packing is kept when :data:`MIN_PACKING_SPEEDUP` times faster; a later dtype
+    (bfloat16) replaces the first only when its path is :data:`MIN_BF16_SPEEDUP` times faster. With one
     dtype and nothing to pack, nothing is timed. Logs every time and the choice.
     """
     timings: dict[tuple[torch.dtype, bool], float] = {}
-    best: tuple[torch.dtype, bool] = (dtypes[0], False)
+    fastest: dict[torch.dtype, tuple[torch.dtype, bool]] = {}
     for dtype in dtypes:
         unet, call = build(dtype)
         layers = packable_layers(unet) if allow_packing else []
         if len(dtypes) == 1 and not layers:
-            return best
-        for packed in (False, True) if layers else (False,):
-            set_packing(layers, packed)
-            timings[dtype, packed] = fastest_call_s(call, repeats)
-            if timings[dtype, packed] * MIN_SPEEDUP <= timings.get(best, float("inf")):
-                best = (dtype, packed)
+            return dtype, False
+        set_packing(layers, False)
+        timings[dtype, False] = fastest_call_s(call, repeats)
+        fastest[dtype] = (dtype, False)
+        if layers:
+            set_packing(layers, True)
+            timings[dtype, True] = fastest_call_s(call, repeats)
+            if timings[dtype, True] * MIN_PACKING_SPEEDUP <= timings[dtype, False]:
+                fastest[dtype] = (dtype, True)
         del unet, call, layers
+    best = fastest[dtypes[0]]
+    for dtype in dtypes[1:]:
+        if timings[fastest[dtype]] * MIN_BF16_SPEEDUP <= timings[best]:
+            best = fastest[dtype]
     logger.info(
         "CPU inference (%s): one U-Net call takes %s; using %s. --policy.inference_dtype=float32 or "
         "bfloat16 fixes the precision, --policy.cpu_packed_weights=false turns packing off.",

@@ -775,7 +775,6 @@ def make_attention_dp3_pre_post_processors(
     # dataset's feature names say so, not the shapes (a 6-d end-effector action has a 6-d state too).
     guard, action_safety = None, None
     if config.rollout_safety and config.commands_joint_positions:
-
         guard, action_safety = make_safety_steps(config, dataset_stats)
     elif config.rollout_safety and dataset_stats is not None and config.action_names is None:
         logger.warning(

@@ -176,10 +176,10 @@ class InferenceUnets:
         if self._cached is None or self._cached[0] != key:
             self._cached = None  # free the stale copy first
             fast = inference_copy(unet, dtype)
-            example = self._example(dtype, device, timesteps, batch_size, global_cond_dim)
             if c.fast_inference:
                 use_matmul_convs(fast, packed)
             if compile_unet:
+                example = self._example(dtype, device, timesteps, batch_size, global_cond_dim)
                 fast = compile_for_inference(fast, example)
                 if fast is None:
                     self.compile_failed = True

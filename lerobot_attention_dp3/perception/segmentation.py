@@ -666,11 +666,10 @@ class GroundedSam2Segmenter(Segmenter):
         if to_detect:
             self.detections += len(to_detect)
             detections = self.detect(frames[to_detect], [prompts[i] for i in to_detect])
-            found = [(i, d[0]) for i, d in zip(to_detect, detections, strict=True) if d is not None]
+            found = [i for i, d in zip(to_detect, detections, strict=True) if d is not None]
             if found:
-                masks[[i for i, _ in found]] = self.segment_boxes(
-                    frames[[i for i, _ in found]], [box for _, box in found]
-                )
+                boxes = [d[0] for d in detections if d is not None]
+                masks[found] = self.segment_boxes(frames[found], boxes)
         if self.redetect_every > 1:
             self._tracks = [mask_box(mask) for mask in masks]
             self._track_prompts = list(prompts)

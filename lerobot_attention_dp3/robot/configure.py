@@ -201,7 +201,6 @@ def write_checkpoint(
 
 def _derive_safety_steps(checkpoint: Path, config: AttentionDP3Config, pre: dict, post: dict) -> None:
     """Replace (or insert) the guard and the action safety step in the pipelines ``pre`` / ``post``."""
-
     unnormalizer = next(
         (s for s in post["steps"] if s.get("registry_name") == "unnormalizer_processor"), None
     )

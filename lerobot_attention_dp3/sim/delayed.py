@@ -35,7 +35,6 @@ from lerobot.policies.rtc import ActionQueue
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.rollout.inference.rtc import _normalize_prev_actions_length
 
-from lerobot_attention_dp3.chunk_schedule import chunk_schedule
 from lerobot_attention_dp3.sim.evaluate import SimulatedArmPolicy
 
 EXECUTIONS = ("sync", "rtc")
@@ -91,8 +90,7 @@ class DelayedArmPolicy(SimulatedArmPolicy):
             return self._raw is None or self._starts_inference(step)
         if self._wait > 0 and not self._failing():
             return False
-        schedule = chunk_schedule(self.policy.config.camera).next_read
-        return self._raw is None or bool(schedule) or self._failing()
+        return super().needs_observation(step)  # the ticks the policy says it reads (chunk_schedule)
 
     def act(self, observation: dict[str, Any] | None) -> np.ndarray:
         observation = self._tick_observation(observation)

@@ -2,8 +2,10 @@
 
 from pathlib import Path
 
+import pytest
 import torch
-from lerobot.policies.factory import make_pre_post_processors
+from lerobot.configs import PreTrainedConfig
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from safetensors.torch import load_file
 
 from lerobot_attention_dp3 import AttentionDP3Policy
@@ -45,3 +47,30 @@ def test_saved_processor_configs_load_by_their_registered_step_names():
     )
     assert names.index("AttentionDP3ObservationProcessorStep") < names.index("NormalizerProcessorStep")
     assert len(post.steps) >= 1
+
+
+@pytest.mark.parametrize("policy_type", ["attention_dp3", "dp3"])
+def test_checkpoint_saved_before_the_config_layout_replays_its_actions(policy_type):
+    """Checkpoints saved at 72fac8e (before the configs were regrouped and dp3 became the base) load with
+    their settings, build the same processor steps and command the same actions from the same frames."""
+    folder = Path(__file__).parent / "data" / f"checkpoint_72fac8e_{policy_type}"
+    reference = load_file(str(folder / "reference_actions.safetensors"))
+    cfg = PreTrainedConfig.from_pretrained(folder)
+    assert cfg.type == policy_type
+    assert (cfg.num_points, cfg.outlier_min_points, cfg.n_action_steps) == (64, 3, 4)
+    assert cfg.state_names[-1] == "gripper.pos" and cfg.inference_dtype == "float32"
+    if policy_type == "attention_dp3":
+        assert (cfg.field_encoder, cfg.fusion, cfg.fields) == ("gated", "late", ["T", "I", "B"])
+    policy = get_policy_class(policy_type).from_pretrained(folder).eval()
+    pre, post = make_pre_post_processors(cfg, pretrained_path=str(folder))
+    assert "AttentionDP3ActionSafetyStep" in [type(step).__name__ for step in post.steps]
+    actions = []
+    for i in range(2):
+        obs = {k.replace("__", ".")[:-2]: v for k, v in reference.items() if k.endswith(f"__{i}")}
+        if policy_type == "dp3":
+            obs.pop("observation.images.front_mask")
+        batch = pre(obs)
+        actions.append(post(policy.select_action(batch, noise=reference["noise"])))
+    assert torch.allclose(torch.stack(actions), reference["actions"], atol=1e-4)
+    chunk = policy.predict_action_chunk(batch, noise=reference["noise"])
+    assert torch.allclose(chunk, reference["chunk"], atol=1e-5)

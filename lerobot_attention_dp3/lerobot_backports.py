@@ -1,6 +1,7 @@
 """Backports of LeRobot fixes that no LeRobot release on PyPI carries yet.
 
-Delete this module and its call in ``__init__`` once the plugin requires a LeRobot with the fixes.
+Delete this module once the plugin requires a LeRobot with the fixes (and base the point-cloud cache's
+reader on LeRobot's own).
 
 Delta-timestamp queries through single-column views (huggingface/lerobot issues #2895 and #4392).
 LeRobot 0.6.1's ``DatasetReader._query_hf_dataset`` reads the rows of a delta query (16 action rows and
@@ -11,14 +12,16 @@ query from cached ``select_columns`` views instead; :func:`apply_dataset_query_b
 for the LeRobot versions known to lack that fix. The samples are identical tensors; only the images
 nobody reads are no longer decoded.
 
-The backport applies to every ``LeRobotDataset`` created in the process, whichever policy trains on
-it. Set ``LEROBOT_ATTENTION_DP3_DATASET_BACKPORT=0`` to keep LeRobot's own code path.
+The backport is part of the reader the plugin installs when one of its policies trains
+(:func:`lerobot_attention_dp3.point_cloud_cache.prepare_training_datasets`), so it serves every
+``LeRobotDataset`` created in that process from then on; importing the package installs nothing. Set
+``LEROBOT_ATTENTION_DP3_DATASET_BACKPORT=0`` to keep LeRobot's own query path.
 """
 
 from __future__ import annotations
 
+import functools
 import inspect
-import logging
 import os
 from importlib import metadata
 
@@ -32,29 +35,10 @@ try:
 except ImportError:  # a LeRobot whose dataset code is laid out differently: nothing to backport
     lerobot_dataset = DatasetReader = None
 
-logger = logging.getLogger(__name__)
-
 DATASET_BACKPORT_ENV = "LEROBOT_ATTENTION_DP3_DATASET_BACKPORT"
 # The newest LeRobot known to read delta rows through ``hf_dataset[key][indices]``.
 LAST_LEROBOT_WITHOUT_COLUMN_VIEWS = Version("0.6.1")
 _OFF_VALUES = ("0", "false", "no", "off")
-
-_announced = False
-
-
-def _announce_once() -> None:
-    """Log, once per process, what the backport changes (at the first dataset it serves)."""
-    global _announced
-    if not _announced:
-        _announced = True
-        logger.info(
-            "lerobot_attention_dp3 backports a LeRobot %s fix (huggingface/lerobot #2895, #4392): datasets "
-            "answer delta-timestamp queries through cached single-column views, so the image columns of "
-            "queried action and state rows are no longer decoded. Same tensors; applies to every policy "
-            "in this process. Set %s=0 to turn it off.",
-            metadata.version("lerobot"), DATASET_BACKPORT_ENV,
-        )
-
 
 if DatasetReader is not None:
 
@@ -68,10 +52,6 @@ if DatasetReader is not None:
 
         # (hf_dataset the views were made from, {key: hf_dataset.select_columns(key)})
         _column_views: tuple[datasets.Dataset, dict[str, datasets.Dataset]] | None = None
-
-        def __init__(self, *args, **kwargs):
-            super().__init__(*args, **kwargs)
-            _announce_once()
 
         def _column_view(self, key: str) -> datasets.Dataset:
             """``hf_dataset.select_columns(key)``, made once per loaded ``hf_dataset`` and kept.
@@ -91,8 +71,11 @@ if DatasetReader is not None:
             """The rows ``query_indices[key]`` (absolute frame indices) of every non-video key, stacked.
 
             Returns ``{key: (len(query_indices[key]), *feature_shape)}``, the tensors LeRobot's own
-            method returns, without formatting the other columns of those rows.
+            method returns, without formatting the other columns of those rows; LeRobot's own method
+            where the backport is off (:func:`backport_unavailable`).
             """
+            if backport_unavailable() is not None:
+                return super()._query_hf_dataset(query_indices)
             result = {}
             for key, indices in query_indices.items():
                 if key in self._meta.video_keys:
@@ -102,7 +85,11 @@ if DatasetReader is not None:
                 result[key] = torch.stack(self._column_view(key)[indices][key])
             return result
 
+else:
+    ColumnViewDatasetReader = None
 
+
+@functools.cache
 def _why_not_applicable() -> str | None:
     """Why this LeRobot must be left alone, or None when it is one the backport was written for."""
     try:
@@ -119,31 +106,17 @@ def _why_not_applicable() -> str | None:
         return f"LeRobot's version {installed!r} cannot be parsed"
     if DatasetReader is None:
         return "LeRobot has no lerobot.datasets.dataset_reader.DatasetReader"
-    if getattr(lerobot_dataset, "DatasetReader", None) is not DatasetReader:
-        return "LeRobotDataset no longer builds lerobot.datasets.dataset_reader.DatasetReader"
+    if getattr(lerobot_dataset, "DatasetReader", None) is None:
+        return "LeRobotDataset no longer builds its readers from lerobot_dataset.DatasetReader"
     method = getattr(DatasetReader, "_query_hf_dataset", None)
     if method is None or list(inspect.signature(method).parameters) != ["self", "query_indices"]:
         return "DatasetReader._query_hf_dataset is not LeRobot 0.6.1's method(self, query_indices)"
     return None
 
 
-def apply_dataset_query_backport() -> bool:
-    """Make every ``LeRobotDataset`` created from now on read delta rows through single-column views.
-
-    Swaps the reader class ``lerobot.datasets.lerobot_dataset`` builds for
-    :class:`ColumnViewDatasetReader`; LeRobot's ``DatasetReader`` itself is not modified. Does nothing
-    when ``LEROBOT_ATTENTION_DP3_DATASET_BACKPORT`` is ``0`` (or ``false``, ``no``, ``off``), or when the
-    installed LeRobot is not one known to lack the fix. Safe to call again. Returns whether the backport
-    is active.
-    """
+def backport_unavailable() -> str | None:
+    """Why the backport is off in this process (``LEROBOT_ATTENTION_DP3_DATASET_BACKPORT`` set to ``0``,
+    ``false``, ``no`` or ``off``, or a LeRobot it was not written for), or None when it applies."""
     if os.environ.get(DATASET_BACKPORT_ENV, "1").strip().lower() in _OFF_VALUES:
-        logger.debug("%s is off: LeRobot's dataset query path is unchanged.", DATASET_BACKPORT_ENV)
-        return False
-    if DatasetReader is not None and issubclass(lerobot_dataset.DatasetReader, ColumnViewDatasetReader):
-        return True
-    reason = _why_not_applicable()
-    if reason is not None:
-        logger.debug("Dataset query backport not applied: %s.", reason)
-        return False
-    lerobot_dataset.DatasetReader = ColumnViewDatasetReader
-    return True
+        return f"{DATASET_BACKPORT_ENV} is off"
+    return _why_not_applicable()

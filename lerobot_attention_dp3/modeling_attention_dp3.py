@@ -1,20 +1,23 @@
-"""Attention-DP3 and DP3 policies.
+"""DP3 and Attention-DP3 policies.
 
-``AttentionDP3Policy`` (a thin LeRobot policy: queues, ``select_action``, ``forward``, EMA) sits over
-``AttentionDP3Model`` (an ``nn.Module``: global conditioning, ``conditional_sample``, ``compute_loss``)
-built from DP3's components:
+``DP3Policy`` (a thin LeRobot policy: queues, ``select_action``, ``predict_action_chunk``, ``forward``,
+EMA) sits over ``DP3Model`` (an ``nn.Module``: global conditioning, ``conditional_sample``,
+``compute_loss``) built from DP3's components:
 
 - ``PointNetEncoder``: per-point ``Linear-LayerNorm-ReLU`` x3, max-pool, ``Linear-LayerNorm`` (DP3).
 - ``StateEncoder``: ``Linear-ReLU-Linear`` (DP3).
-- ``TriFieldEncoder``: the attention branch (paper 3.3): one PointNet-style encoder per field, fused by
-  a linear layer into ``z_attn``; or one shared encoder; or nothing (``early`` fusion / ``dp3``).
 - LeRobot's ``DiffusionConditionalUnet1d`` (FiLM conditional U-Net 1D) with its own layers, and diffusers'
   DDIM scheduler.
 
+``AttentionDP3Policy`` and ``AttentionDP3Model`` add the attention branch (paper 3.3): the U-Net is
+conditioned on ``c = [z_pc, z_state, z_attn]`` for each of the ``n_obs_steps`` frames, ``z_attn`` from
+
+- ``GatedFieldPooling`` (the default): each field gates the point encoder's per-point features; or
+- ``TriFieldEncoder``: one PointNet-style encoder per field, fused by a linear layer (the paper's), or
+  one shared encoder; or nothing (``early`` fusion: the point encoder reads the fields).
+
 This module is what trains, saves and loads. Sampling goes through an inference copy of the U-Net
 (bf16, CPU GEMM kernels, compiled) that :mod:`lerobot_attention_dp3.inference` derives from it.
-
-The U-Net is conditioned on ``c = [z_pc, z_state, z_attn]`` for each of the ``n_obs_steps`` frames.
 """
 
 from __future__ import annotations
@@ -40,18 +43,12 @@ from torch import Tensor, nn
 
 from .augmentation import augment_batch
 from .chunk_schedule import chunk_schedule
-from .configuration_attention_dp3 import (
-    FIELD_CHANNELS,
-    OBS_ATTENTION_FIELDS,
-    OBS_POINT_CLOUD,
-    AttentionDP3Config,
-    DP3Config,
-)
+from .configuration_attention_dp3 import AttentionDP3Config, DP3Config
 from .inference import InferenceUnets
+from .keys import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
 from .perception.calibration import CameraCalibration
+from .perception.geometry import FIELD_CHANNELS
 from .perception.segmentation import DEFAULT_DETECTOR, DEFAULT_SAM
-from .point_cloud_cache import attach_point_cloud_cache
-from .processor_attention_dp3 import AttentionDP3ObservationProcessorStep, observation_step_config
 
 logger = logging.getLogger(__name__)
 
@@ -248,42 +245,24 @@ def rtc_guidance_strength(alpha_bar: float, max_guidance_weight: float) -> float
     return min(1.0, (1 - tau) * weight)
 
 
-class AttentionDP3Model(nn.Module):
-    """Observation encoders + conditional U-Net + DDIM: the whole denoising model.
+class DP3Model(nn.Module):
+    """Observation encoders + conditional U-Net + DDIM: DP3's whole denoising model.
 
     Batch keys (after the preprocessor and the normalizer): ``observation.state`` ``(B, T, S)``
     normalised to [-1, 1]; ``observation.point_cloud`` ``(B, T, N, 3)`` metres in the robot base frame
-    (normalised here by the workspace box to [-1, 1], as DP3 min-max normalises xyz);
-    ``observation.attention_fields`` ``(B, T, N, 3)``; in training ``action`` ``(B, horizon, A)``.
+    (normalised here by the workspace box to [-1, 1], as DP3 min-max normalises xyz); in training
+    ``action`` ``(B, horizon, A)``. The U-Net is conditioned on ``[z_pc, z_state]`` per frame.
     """
 
-    def __init__(self, config: AttentionDP3Config):
+    def __init__(self, config: DP3Config):
         super().__init__()
         self.config = config
         state_dim = config.robot_state_feature.shape[0]
-        self.field_channels = [FIELD_CHANNELS[f] for f in config.fields] if config.uses_attention else []
-        early = config.uses_attention and config.fusion == "early"
-        extra_point_channels = len(self.field_channels) if early else 0
         self.point_encoder = PointNetEncoder(
-            3 + extra_point_channels, config.pointnet_hidden_dims, config.encoder_output_dim
+            3 + self._point_field_channels(config), config.pointnet_hidden_dims, config.encoder_output_dim
         )
         self.state_encoder = StateEncoder(state_dim, config.state_hidden_dim, config.state_output_dim)
-        self.field_encoder = None
-        cond_per_step = config.encoder_output_dim + config.state_output_dim
-        if config.uses_attention and config.field_encoder == "gated":
-            self.field_encoder = GatedFieldPooling(
-                len(self.field_channels), config.pointnet_hidden_dims[-1], config.field_feature_dim
-            )
-            cond_per_step += config.field_feature_dim
-        elif config.uses_attention and not early:
-            self.field_encoder = TriFieldEncoder(
-                len(self.field_channels),
-                config.fusion,
-                config.field_encoder == "geometric",
-                config.field_hidden_dims,
-                config.field_feature_dim,
-            )
-            cond_per_step += config.field_feature_dim
+        cond_per_step = config.encoder_output_dim + config.state_output_dim + self._build_attention(config)
         self.global_cond_dim = cond_per_step * config.n_obs_steps
         self.unet = DiffusionConditionalUnet1d(config, global_cond_dim=self.global_cond_dim)
         self.noise_scheduler = DDIMScheduler(
@@ -305,30 +284,28 @@ class AttentionDP3Model(nn.Module):
         # EMA warm-up schedule instead of restarting it.
         self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
 
+    def _point_field_channels(self, config: DP3Config) -> int:
+        """Field channels the point encoder reads beside xyz (none in DP3)."""
+        return 0
+
+    def _build_attention(self, config: DP3Config) -> int:
+        """Build the modules that encode more than the cloud and the state, built between the state
+        encoder and the U-Net (none in DP3); returns the width they add to each frame's conditioning."""
+        return 0
+
+    def _encode_cloud(self, xyz: Tensor, batch: dict[str, Tensor]) -> tuple[Tensor, list[Tensor]]:
+        """``z_pc`` ``(B*T, encoder_output_dim)`` of the normalised cloud ``xyz`` ``(B*T, N, 3)``, and the
+        features that follow ``z_state`` in the conditioning (none in DP3)."""
+        return self.point_encoder(xyz), []
+
     def _prepare_global_conditioning(self, batch: dict[str, Tensor]) -> Tensor:
         """``(B, n_obs_steps * cond_per_step)`` from the last ``n_obs_steps`` observation frames."""
         state = batch[OBS_STATE][:, : self.config.n_obs_steps]
         points = batch[OBS_POINT_CLOUD][:, : self.config.n_obs_steps]
         b, t = state.shape[:2]
         xyz = 2 * (points - self.workspace_min) / (self.workspace_max - self.workspace_min) - 1
-        xyz = xyz.flatten(0, 1)
-        features = [self.state_encoder(state.flatten(0, 1))]
-        fields = None
-        if self.field_channels:
-            fields = (
-                batch[OBS_ATTENTION_FIELDS][:, : self.config.n_obs_steps]
-                .flatten(0, 1)[..., self.field_channels]
-            )
-        if isinstance(self.field_encoder, GatedFieldPooling):
-            per_point = self.point_encoder.mlp(xyz)
-            features.insert(0, self.point_encoder.pool(per_point))
-            features.append(self.field_encoder(fields, per_point))
-        elif self.field_encoder is None and fields is not None:
-            features.insert(0, self.point_encoder(torch.cat([xyz, fields], dim=-1)))
-        else:
-            features.insert(0, self.point_encoder(xyz))
-        if isinstance(self.field_encoder, TriFieldEncoder):
-            features.append(self.field_encoder(fields, xyz))
+        z_pc, after_state = self._encode_cloud(xyz.flatten(0, 1), batch)
+        features = [z_pc, self.state_encoder(state.flatten(0, 1)), *after_state]
         return torch.cat(features, dim=-1).reshape(b, t, -1).flatten(1)
 
     def _sampling_scheduler(self) -> DDIMScheduler:
@@ -443,6 +420,45 @@ class AttentionDP3Model(nn.Module):
         return squared.sum() / (valid.sum() * prediction.shape[-1]).clamp_min(1)
 
 
+class AttentionDP3Model(DP3Model):
+    """DP3's model with the attention branch: the U-Net is conditioned on ``[z_pc, z_state, z_attn]`` per
+    frame, ``z_attn`` encoded from ``observation.attention_fields`` ``(B, T, N, 3)`` (paper 3.3-3.4):
+    gated pooling of the point encoder's features (``gated``), one encoder per field or one shared
+    (``scalar``, ``geometric``), or the fields read by the point encoder itself (``early`` fusion)."""
+
+    def _point_field_channels(self, config: AttentionDP3Config) -> int:
+        return len(config.fields) if config.fusion == "early" else 0
+
+    def _build_attention(self, config: AttentionDP3Config) -> int:
+        self.field_channels = [FIELD_CHANNELS[f] for f in config.fields]
+        if config.field_encoder == "gated":
+            self.field_encoder = GatedFieldPooling(
+                len(self.field_channels), config.pointnet_hidden_dims[-1], config.field_feature_dim
+            )
+        elif config.fusion != "early":
+            self.field_encoder = TriFieldEncoder(
+                len(self.field_channels),
+                config.fusion,
+                config.field_encoder == "geometric",
+                config.field_hidden_dims,
+                config.field_feature_dim,
+            )
+        else:
+            self.field_encoder = None
+            return 0
+        return config.field_feature_dim
+
+    def _encode_cloud(self, xyz: Tensor, batch: dict[str, Tensor]) -> tuple[Tensor, list[Tensor]]:
+        fields = batch[OBS_ATTENTION_FIELDS][:, : self.config.n_obs_steps].flatten(0, 1)
+        fields = fields[..., self.field_channels]
+        if isinstance(self.field_encoder, GatedFieldPooling):
+            per_point = self.point_encoder.mlp(xyz)
+            return self.point_encoder.pool(per_point), [self.field_encoder(fields, per_point)]
+        if self.field_encoder is None:  # early fusion
+            return self.point_encoder(torch.cat([xyz, fields], dim=-1)), []
+        return self.point_encoder(xyz), [self.field_encoder(fields, xyz)]
+
+
 def _check_finite(batch: dict[str, Tensor], keys: list[str]) -> None:
     for key in keys:
         if key in batch and not torch.isfinite(batch[key]).all():
@@ -452,13 +468,14 @@ def _check_finite(batch: dict[str, Tensor], keys: list[str]) -> None:
             )
 
 
-class AttentionDP3Policy(PreTrainedPolicy):
-    """Attention-DP3 (paper: DP3 + geometry-aligned tri-field attention), as a LeRobot policy."""
+class DP3Policy(PreTrainedPolicy):
+    """DP3 (Ze et al., 2024) as a LeRobot policy: point cloud + state, no attention branch."""
 
-    config_class = AttentionDP3Config
-    name = "attention_dp3"
+    config_class = DP3Config
+    name = "dp3"
+    model_class = DP3Model
 
-    def __init__(self, config: AttentionDP3Config, dataset_stats=None, dataset_meta=None, **kwargs):
+    def __init__(self, config: DP3Config, dataset_stats=None, **kwargs):
         super().__init__(config)
         if config.type != self.name:
             raise TypeError(
@@ -466,13 +483,13 @@ class AttentionDP3Policy(PreTrainedPolicy):
                 f"its own class (DP3Policy for dp3, AttentionDP3Policy for attention_dp3)."
             )
         config.validate_features()
-        self.model = AttentionDP3Model(config)
+        self.model = self.model_class(config)
         # EMA of the weights (DP3: power 0.75, max 0.9999). The EMA copy is what inference uses and what
         # model.safetensors holds; diffusers' EMAModel (given no parameters of its own) supplies the decay.
         # The first update has decay 0 (EMA = weights), so the copy is made then: a policy loaded for
         # inference holds one copy of the weights. A training checkpoint also holds the live weights
         # (live_model.safetensors), which get_optim_params restores when training resumes.
-        self.ema_model: AttentionDP3Model | None = None
+        self.ema_model: DP3Model | None = None
         self._ema_schedule = EMAModel(
             [], decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power
         )
@@ -485,17 +502,12 @@ class AttentionDP3Policy(PreTrainedPolicy):
         # augmentation moves points.
         calibration = CameraCalibration.from_dict(config.calibration, source="in the policy config")
         self._depth_camera_origin = torch.as_tensor(calibration.T_base_depth[:3, 3], dtype=torch.float32)
-        if dataset_meta is not None:
-            # lerobot-train (fresh, --resume or --policy.path) builds the policy with its dataset's
-            # metadata before the dataloader starts: the dataset then reads clouds, not images.
-            attach_point_cloud_cache(
-                config, dataset_meta, AttentionDP3ObservationProcessorStep(**observation_step_config(config))
-            )
         self.reset()
 
     @property
     def _observation_keys(self) -> list[str]:
-        return [OBS_STATE, OBS_POINT_CLOUD] + ([OBS_ATTENTION_FIELDS] if self.config.uses_attention else [])
+        """The preprocessed observation keys the model reads."""
+        return [OBS_STATE, OBS_POINT_CLOUD]
 
     def get_optim_params(self) -> dict:
         """The live weights the optimizer trains (``lerobot-train`` calls this once, before the first step).
@@ -517,10 +529,10 @@ class AttentionDP3Policy(PreTrainedPolicy):
         self._warned_rtc_frames = False
         chunk_schedule(self.config.camera).reset()
 
-    def _inference_model(self) -> AttentionDP3Model:
+    def _inference_model(self) -> DP3Model:
         return self.ema_model if self.ema_model is not None else self.model
 
-    def _unet_for_inference(self, model: AttentionDP3Model, batch_size: int) -> nn.Module:
+    def _unet_for_inference(self, model: DP3Model, batch_size: int) -> nn.Module:
         """The U-Net that samples a batch of ``batch_size`` (see
         :class:`~lerobot_attention_dp3.inference.InferenceUnets`)."""
         return self._inference_unets.get(
@@ -727,7 +739,7 @@ class AttentionDP3Policy(PreTrainedPolicy):
             save("model.", LIVE_WEIGHTS_FILE)
 
     @classmethod
-    def _load_as_safetensor(cls, model: AttentionDP3Policy, model_file: str, map_location: str, strict: bool):
+    def _load_as_safetensor(cls, model: DP3Policy, model_file: str, map_location: str, strict: bool):
         """Load a checkpoint's weights; any missing, extra or reshaped key is an error.
 
         ``policy.model`` gets the weights of ``model_file`` (the EMA weights of a training checkpoint), which
@@ -742,7 +754,7 @@ class AttentionDP3Policy(PreTrainedPolicy):
         return model
 
     @staticmethod
-    def _read_weights(model: AttentionDP3Policy, weights_file: str) -> dict[str, Tensor]:
+    def _read_weights(model: DP3Policy, weights_file: str) -> dict[str, Tensor]:
         """The ``model.*`` tensors of ``weights_file``, without the prefix, checked against
         ``model.model``."""
         try:
@@ -797,8 +809,6 @@ class AttentionDP3Policy(PreTrainedPolicy):
     def requirements_markdown(self, dataset_meta=None) -> str:
         """Markdown: camera keys, calibration, crop box and prompt this checkpoint expects."""
         c = self.config
-        calib = c.calibration or {}
-        color, depth = calib.get("color", {}), calib.get("depth", {})
         tasks = [str(t) for t in dataset_meta.tasks.index] if dataset_meta is not None else []
         lines = [
             "## Running this policy",
@@ -807,9 +817,7 @@ class AttentionDP3Policy(PreTrainedPolicy):
             f"{_plugin_version()}, which is not on PyPI: install it from a clone of its repository "
             "(`pip install -e '.[seg,robot]'`), then `lerobot-rollout --policy.path=<this repo>` finds it.",
             "",
-            f"- RGB-D camera `{c.camera}`: `{c.depth_key}` (uint16 raw depth, "
-            f"{depth.get('width')}x{depth.get('height')} at calibration time, unit {depth.get('unit_m')} m)"
-            + (f", `{c.rgb_key}` ({color.get('width')}x{color.get('height')})" if c.uses_attention else ""),
+            f"- RGB-D camera `{c.camera}`: " + ", ".join(self._camera_streams_markdown()),
             "- `observation.state`: "
             f"{c.robot_state_feature.shape[0] if c.robot_state_feature else '?'} values; "
             f"`action`: {c.action_feature.shape[0] if c.action_feature else '?'} values",
@@ -819,36 +827,21 @@ class AttentionDP3Policy(PreTrainedPolicy):
             "--mask-source grounded_sam2`.",
             f"- Workspace crop (robot base frame, metres): min {list(c.workspace_min)}, "
             f"max {list(c.workspace_max)}; {c.num_points} points",
+            *self._mask_requirements_markdown(tasks),
         ]
-        if c.uses_attention:
-            lines.append(
-                f"- Target mask `{c.mask_key}` from a segmenter, prompted with the task"
-                + (f" (trained on: {', '.join(repr(t) for t in tasks)})" if tasks else "")
-                + f"; fields {c.fields}, {c.fusion} fusion, {c.field_encoder} field encoder"
-            )
-            if c.mask_source == "observation":
-                lines.append(
-                    "- The masks come with the observation (the training masks were annotated): on an arm, "
-                    "configure a copy with an online segmenter first, `attention-dp3-configure --checkpoint "
-                    "<this repo> --output <folder> --mask-source grounded_sam2` (`--push-to-hub <repo>` "
-                    "uploads it); without one the rollout stops on its first tick, before the arm moves"
-                )
-            if c.mask_source == "grounded_sam2" or c.mask_source == "observation":
-                lines.append(
-                    f"- Grounded SAM 2 loads its weights from the Hub cache: download them once with "
-                    f"`hf download {DEFAULT_DETECTOR}` and `hf download {DEFAULT_SAM}` (or the models named "
-                    "in `segmenter`)"
-                )
-            provenance = c.mask_provenance or {}
-            if provenance.get("segmenter"):
-                options = ", ".join(f"{k}={v}" for k, v in provenance["segmenter"].items() if k != "kind")
-                prompt = provenance.get("prompt")
-                lines.append(
-                    f"- Training masks made by `{provenance['segmenter'].get('kind')}` ({options}), prompt "
-                    + (f"{prompt!r}" if prompt is not None else "the task string")
-                    + "; `attention-dp3-configure --mask-source ...` defaults to the same at rollout"
-                )
         return "\n".join(lines) + "\n"
+
+    def _camera_streams_markdown(self) -> list[str]:
+        """The camera streams this checkpoint reads, for the model card."""
+        depth = (self.config.calibration or {}).get("depth", {})
+        return [
+            f"`{self.config.depth_key}` (uint16 raw depth, {depth.get('width')}x{depth.get('height')} at "
+            f"calibration time, unit {depth.get('unit_m')} m)"
+        ]
+
+    def _mask_requirements_markdown(self, tasks: list[str]) -> list[str]:
+        """What the target mask needs at rollout, for the model card (nothing for DP3)."""
+        return []
 
 
 def _plugin_version() -> str:
@@ -859,8 +852,51 @@ def _plugin_version() -> str:
         return "(not installed)"
 
 
-class DP3Policy(AttentionDP3Policy):
-    """DP3 (Ze et al., 2024) as a LeRobot policy: point cloud + state, no attention branch."""
+class AttentionDP3Policy(DP3Policy):
+    """Attention-DP3 (paper: DP3 + geometry-aligned tri-field attention), as a LeRobot policy."""
 
-    config_class = DP3Config
-    name = "dp3"
+    config_class = AttentionDP3Config
+    name = "attention_dp3"
+    model_class = AttentionDP3Model
+
+    @property
+    def _observation_keys(self) -> list[str]:
+        return [*super()._observation_keys, OBS_ATTENTION_FIELDS]
+
+    def _camera_streams_markdown(self) -> list[str]:
+        color = (self.config.calibration or {}).get("color", {})
+        return [
+            *super()._camera_streams_markdown(),
+            f"`{self.config.rgb_key}` ({color.get('width')}x{color.get('height')})",
+        ]
+
+    def _mask_requirements_markdown(self, tasks: list[str]) -> list[str]:
+        c = self.config
+        lines = [
+            f"- Target mask `{c.mask_key}` from a segmenter, prompted with the task"
+            + (f" (trained on: {', '.join(repr(t) for t in tasks)})" if tasks else "")
+            + f"; fields {c.fields}, {c.fusion} fusion, {c.field_encoder} field encoder"
+        ]
+        if c.mask_source == "observation":
+            lines.append(
+                "- The masks come with the observation (the training masks were annotated): on an arm, "
+                "configure a copy with an online segmenter first, `attention-dp3-configure --checkpoint "
+                "<this repo> --output <folder> --mask-source grounded_sam2` (`--push-to-hub <repo>` "
+                "uploads it); without one the rollout stops on its first tick, before the arm moves"
+            )
+        if c.mask_source in ("grounded_sam2", "observation"):
+            lines.append(
+                f"- Grounded SAM 2 loads its weights from the Hub cache: download them once with "
+                f"`hf download {DEFAULT_DETECTOR}` and `hf download {DEFAULT_SAM}` (or the models named "
+                "in `segmenter`)"
+            )
+        provenance = c.mask_provenance or {}
+        if provenance.get("segmenter"):
+            options = ", ".join(f"{k}={v}" for k, v in provenance["segmenter"].items() if k != "kind")
+            prompt = provenance.get("prompt")
+            lines.append(
+                f"- Training masks made by `{provenance['segmenter'].get('kind')}` ({options}), prompt "
+                + (f"{prompt!r}" if prompt is not None else "the task string")
+                + "; `attention-dp3-configure --mask-source ...` defaults to the same at rollout"
+            )
+        return lines

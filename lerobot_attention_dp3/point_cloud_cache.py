@@ -6,20 +6,25 @@ the crop and sampling settings and this plugin's geometry code. ``lerobot-train`
 every camera image of every sampled frame at every step and rebuilds the cloud; on a small CPU that is
 most of a step. DP3 itself trains from clouds computed in advance.
 
-With ``--policy.point_cloud_cache=true`` (the default), the policy, which ``lerobot-train`` builds with
-its dataset's metadata (``dataset_meta``; fresh, ``--resume`` and ``--policy.path`` alike) before the
-dataloader starts:
+With ``--policy.point_cloud_cache=true`` (the default), training goes like this:
 
-1. builds (once) or reloads the dataset's clouds and fields under ``point_cloud_cache_dir`` (default
-   ``$HF_LEROBOT_HOME/attention_dp3_point_clouds``), in a folder named by a digest of everything that
-   changes them (:func:`cache_key`), through the observation step's own
-   :meth:`~lerobot_attention_dp3.processor_attention_dp3.AttentionDP3ObservationProcessorStep.training_frames`;
-2. hands the cache to the training dataset through that metadata object, which the dataset's reader
-   holds too;
-3. :class:`PointCloudCacheDatasetReader` then answers every sample without decoding a camera key: it
-   reads the row's non-image columns through one column view and each delta key (state, action)
-   through a single-column view, and the clouds and fields of the observation frames (LeRobot's own
-   clamped delta indices) from the cache's memory-mapped arrays;
+1. ``lerobot-train`` reads the policy config's delta indices just before it creates the training dataset
+   (``lerobot.datasets.factory.resolve_delta_timestamps``; fresh, ``--resume`` and ``--policy.path``
+   alike). That read calls :func:`prepare_training_datasets`, the one point where the plugin joins
+   LeRobot's training: it installs :class:`PointCloudCacheDatasetReader` as the reader LeRobot's
+   datasets are built with (logged once) and hands it the config. Nothing is installed by importing the
+   package, nor for another policy's training.
+2. The reader of the training dataset created next builds (once) or reloads the dataset's clouds and
+   fields under ``point_cloud_cache_dir`` (default ``$HF_LEROBOT_HOME/attention_dp3_point_clouds``), in
+   a folder named by a digest of everything that changes them (:func:`cache_key`), through the
+   observation step's own
+   :meth:`~lerobot_attention_dp3.processor_attention_dp3.AttentionDP3ObservationProcessorStep.training_frames`,
+   and attaches the cache to the dataset's metadata.
+3. It then answers every sample without decoding a camera key: it reads the row's non-image columns
+   through one column view and each delta key (state, action) through a single-column view, and the
+   clouds and fields of the observation frames (LeRobot's own clamped delta indices) from the cache's
+   memory-mapped arrays; a dataset without a cache is read as LeRobot reads it, with the dataset query
+   backport of :mod:`lerobot_attention_dp3.lerobot_backports`;
 4. the observation step passes those through unchanged (only in training, only when the batch has no
    depth image).
 
@@ -41,24 +46,22 @@ import time
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
+from lerobot.configs import PreTrainedConfig
+from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
 from tqdm import tqdm
 
-from .configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
-from .lerobot_backports import apply_dataset_query_backport
+from .keys import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD, OBSERVATION_STEP
+from .lerobot_backports import ColumnViewDatasetReader, backport_unavailable
 
 try:
     from lerobot.datasets import lerobot_dataset
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 except ImportError:  # a LeRobot laid out differently: no cache (see reader_unavailable)
     lerobot_dataset = LeRobotDatasetMetadata = None
-
-if TYPE_CHECKING:
-    from .configuration_attention_dp3 import AttentionDP3Config
-    from .processor_attention_dp3 import AttentionDP3ObservationProcessorStep
 
 logger = logging.getLogger(__name__)
 
@@ -103,7 +106,7 @@ def code_fingerprint() -> str:
     return digest.hexdigest()
 
 
-def cache_key(step: AttentionDP3ObservationProcessorStep, root: Path) -> tuple[str, dict[str, Any]]:
+def cache_key(step: ObservationProcessorStep, root: Path) -> tuple[str, dict[str, Any]]:
     """The cache folder's name for ``step``'s outputs on the dataset at ``root``, and what it digests:
     the step's settings that change a training frame (calibration, workspace box, point count, depth
     unit and range, FPS input cap, target-point share, masks on or off), the dataset's files and the
@@ -149,31 +152,68 @@ class PointCloudCache:
 
 def reader_unavailable() -> str | None:
     """Why this LeRobot's dataset reader cannot serve the cache, or None when it can."""
-    if lerobot_dataset is None:
-        return "LeRobot has no lerobot.datasets.lerobot_dataset"
-    reader = lerobot_dataset.DatasetReader
-    if not issubclass(reader, PointCloudCacheDatasetReader):
-        return "another DatasetReader class is installed"
-    method = getattr(reader, "_get_query_indices", None)
+    if lerobot_dataset is None or ColumnViewDatasetReader is None:
+        return "LeRobot has no lerobot.datasets.lerobot_dataset.DatasetReader"
+    method = getattr(lerobot_dataset.DatasetReader, "_get_query_indices", None)
     if method is None or list(inspect.signature(method).parameters) != ["self", "abs_idx", "ep_idx"]:
         return "DatasetReader._get_query_indices is not LeRobot 0.6.1's method(self, abs_idx, ep_idx)"
     return None
 
 
-if lerobot_dataset is not None:
-    apply_dataset_query_backport()  # first: the cache's reader extends the reader the backport installs
+# The config of the plugin policy whose training dataset is created next (prepare_training_datasets).
+_next_training_config: list[Any] = [None]
 
-    class PointCloudCacheDatasetReader(lerobot_dataset.DatasetReader):
-        """LeRobot's dataset reader (or the backport's, whichever the package installed before this
-        module) that answers samples of a dataset with a :class:`PointCloudCache` attached to its
-        metadata from the cache, decoding no camera key. Without one it is its base class unchanged.
 
-        A module-level class, so that DataLoader workers started with ``spawn`` unpickle it by name.
+def prepare_training_datasets(config: PreTrainedConfig) -> None:
+    """Join LeRobot's training for a policy of this plugin (``config``: a ``dp3`` or ``attention_dp3``
+    config): the one point where the plugin changes how LeRobot reads datasets.
+
+    ``lerobot-train`` calls this through the config's ``action_delta_indices``, which it reads right
+    before it creates the training dataset. The first call installs :class:`PointCloudCacheDatasetReader`
+    as the class LeRobot's datasets are read with, logged once; every call hands ``config`` to the next
+    dataset created with delta timestamps, whose reader then attaches the config's point-cloud cache.
+    Importing the package installs nothing, and another policy's training never comes here.
+    """
+    _next_training_config[0] = config
+    if lerobot_dataset is not None and lerobot_dataset.DatasetReader is PointCloudCacheDatasetReader:
+        return
+    reason = reader_unavailable()
+    if reason is not None:
+        logger.info("Training datasets are read as LeRobot reads them: %s.", reason)
+        return
+    lerobot_dataset.DatasetReader = PointCloudCacheDatasetReader
+    backport = backport_unavailable()
+    logger.info(
+        "lerobot_attention_dp3 trains: datasets created from now on are read by its %s, which trains from "
+        "the point-cloud cache without decoding camera images (--policy.point_cloud_cache=false: off) "
+        "and answers delta queries from single-column views, as LeRobot's main branch does (%s).",
+        PointCloudCacheDatasetReader.__name__,
+        "huggingface/lerobot #2895, #4392" if backport is None else f"off: {backport}",
+    )
+
+
+if ColumnViewDatasetReader is not None:
+
+    class PointCloudCacheDatasetReader(ColumnViewDatasetReader):
+        """LeRobot's dataset reader (with the dataset query backport) that answers samples of a dataset
+        with a :class:`PointCloudCache` attached to its metadata from the cache, decoding no camera key.
+        Without one it is its base class unchanged.
+
+        The reader of a training dataset (one created with delta timestamps after
+        :func:`prepare_training_datasets`) builds or reloads the cache when it is created. A
+        module-level class, so that DataLoader workers started with ``spawn`` unpickle it by name.
         """
 
         # (hf_dataset the views were made from, {column(s): view}): one view of the row without the
         # skipped camera columns, and one single-column view per delta key
         _cache_views: tuple[Any, dict[Any, Any]] | None = None
+
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            config = _next_training_config[0]
+            if config is not None and self.delta_indices is not None:
+                _next_training_config[0] = None  # the cache's own dataset, built below, is not for training
+                attach_point_cloud_cache(config, self._meta)
 
         def get_item(self, idx) -> dict:
             cache = getattr(self._meta, CACHE_ATTRIBUTE, None)
@@ -214,33 +254,38 @@ if lerobot_dataset is not None:
                 views[columns] = source.select_columns(keep)
             return views[columns]
 
-    lerobot_dataset.DatasetReader = PointCloudCacheDatasetReader
 else:
     PointCloudCacheDatasetReader = None
 
 
-def why_not_cached(config: AttentionDP3Config, meta: Any) -> str | None:
-    """Why a training run with ``config`` on the dataset of ``meta`` cannot use the cache, or None."""
+def why_not_cached(config: PreTrainedConfig, meta: Any) -> str | None:
+    """Why a training run with ``config`` (a plugin policy's) on the dataset of ``meta`` cannot use the
+    cache, or None."""
     if not config.point_cloud_cache:
         return "--policy.point_cloud_cache=false"
     if meta is None or LeRobotDatasetMetadata is None or not isinstance(meta, LeRobotDatasetMetadata):
         return "the policy was not built with one LeRobotDataset's metadata"
     if config.uses_attention and config.mask_source != "observation":
         return f"mask_source={config.mask_source!r} segments the RGB images at every step"
+    if config.depth_key not in meta.features:
+        return f"the dataset has no '{config.depth_key}'"
+    if config.calibration is None:
+        return "the config has no camera calibration"
     return reader_unavailable()
 
 
-def attach_point_cloud_cache(
-    config: AttentionDP3Config, meta: Any, step: AttentionDP3ObservationProcessorStep
-) -> PointCloudCache | None:
-    """Build or reload the cache of ``step``'s outputs for the dataset of ``meta`` and attach it to
-    ``meta``, so that the dataset holding ``meta`` reads clouds instead of camera images. Returns the
-    cache, or None (with the reason logged) when this run trains the usual way."""
+def attach_point_cloud_cache(config: PreTrainedConfig, meta: Any) -> PointCloudCache | None:
+    """Build or reload the cache of the config's observation step outputs for the dataset of ``meta``
+    and attach it to ``meta``, so that the dataset holding ``meta`` reads clouds instead of camera
+    images. Returns the cache, or None (with the reason logged) when this run trains the usual way."""
     reason = why_not_cached(config, meta)
     if reason is not None:
         if config.point_cloud_cache and meta is not None:
             logger.info("Point-cloud cache not used: %s; clouds are computed at every step.", reason)
         return None
+    # The step is built by its registered name, as LeRobot builds a saved pipeline's steps: this module
+    # sits below the processor module, which imports the config, which calls prepare_training_datasets.
+    step = ProcessorStepRegistry.get(OBSERVATION_STEP)(**config.observation_step_settings())
     root = Path(meta.root)
     key, keyed = cache_key(step, root)
     base = Path(config.point_cloud_cache_dir) if config.point_cloud_cache_dir else default_cache_dir()
@@ -264,7 +309,7 @@ def attach_point_cloud_cache(
     return cache
 
 
-def _build(meta: Any, step: AttentionDP3ObservationProcessorStep, directory: Path, keyed: dict) -> None:
+def _build(meta: Any, step: ObservationProcessorStep, directory: Path, keyed: dict) -> None:
     """Compute every frame's outputs once and write them to ``directory`` (atomically: a temporary
     folder renamed at the end, so an interrupted build leaves no half cache)."""
     dataset = lerobot_dataset.LeRobotDataset(

@@ -15,7 +15,7 @@ from __future__ import annotations
 import hashlib
 import logging
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -33,23 +33,15 @@ from lerobot.processor.factory import make_default_policy_processor_steps, make_
 from torch import Tensor
 
 from .chunk_schedule import ChunkSchedule, chunk_schedule
-from .configuration_attention_dp3 import (
-    MASK_SOURCES,
-    OBS_ATTENTION_FIELDS,
-    OBS_POINT_CLOUD,
-    AttentionDP3Config,
-    camera_keys,
-)
+from .configuration_attention_dp3 import DP3Config
 from .faults import NO_SAFETY_STEPS, SAFETY_CHANNEL_KEY, StaleInput, reuse_ticks, safety_channel
+from .keys import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD, OBSERVATION_STEP, SEGMENTATION_STEP, camera_keys
 from .perception import geometry
-from .perception.calibration import CameraCalibration
 from .perception.segmentation import SegmentationError, make_segmenter
 from .safety_steps import make_safety_steps
+from .settings import DEPTH_UNITS_M, MaskSettings, PointCloudSettings
 
 logger = logging.getLogger(__name__)
-
-DEPTH_UNITS_M = {"mm": 0.001, "m": 1.0}
-
 
 def observation_is_consumed(tick: int, n_obs_steps: int, n_action_steps: int) -> bool:
     """Whether the observation of control tick ``tick`` (0 at the episode start) reaches the policy.
@@ -67,8 +59,8 @@ class EmptyPointCloudError(ValueError):
 
 
 @dataclass
-@ProcessorStepRegistry.register(name="attention_dp3_observation_processor")
-class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
+@ProcessorStepRegistry.register(name=OBSERVATION_STEP)
+class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProcessorStep):
     """Depth (+ target mask) -> ``observation.point_cloud`` (+ ``observation.attention_fields``).
 
     For every observation frame: depth to metres, back-projection with the depth intrinsics, transform to
@@ -105,43 +97,20 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
     point-cloud cache of :mod:`lerobot_attention_dp3.point_cloud_cache`) passes through unchanged.
     """
 
-    camera: str = "front"
-    calibration: dict[str, Any] | None = None
-    calibration_file: str | None = None
-    workspace_min: list[float] = field(default_factory=lambda: [-1.0, -1.0, -1.0])
-    workspace_max: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])
-    num_points: int = 1024
-    max_depth_m: float = 3.0
-    dataset_depth_unit: str = "mm"
-    max_fps_input_points: int = 16384
-    target_points: float = 0.0
-    outlier_min_points: int = 0
-    outlier_voxel_m: float = 0.01
     use_mask: bool = True
     cache_frames: int = 20000
     fault_reuse_s: float = 1.0
     fps: float = 30.0
 
     def __post_init__(self):
-        if self.calibration_file:
-            self.calibration = CameraCalibration.load(self.calibration_file).to_dict()
-            self.calibration_file = None
-        if self.calibration is None:
+        self._calib = self.read_calibration("of the preprocessor")
+        self.calibration_file = None  # the step saves the calibration's content, not a path
+        if self._calib is None:
             raise ValueError(
                 "attention_dp3_observation_processor: no camera calibration. Set --policy.calibration_file "
                 "to the camera's calibration JSON (see calibration/README.md)."
             )
-        self._calib = CameraCalibration.from_dict(self.calibration, source="of the preprocessor")
-        if self._calib.camera != self.camera:
-            raise ValueError(
-                f"The calibration is for camera '{self._calib.camera}' but the policy uses camera "
-                f"'{self.camera}'. Pass the calibration of camera '{self.camera}' or set --policy.camera."
-            )
-        if self.dataset_depth_unit not in DEPTH_UNITS_M:
-            raise ValueError(
-                f"dataset_depth_unit={self.dataset_depth_unit!r}: use 'mm' or 'm' "
-                "(the dataset's --dataset.depth_output_unit)."
-            )
+        self.check_point_cloud()
         self.depth_key = camera_keys(self.camera).depth
         self.mask_key = camera_keys(self.camera).mask
         self._device_cache: dict[torch.device, dict[str, Tensor]] = {}
@@ -158,23 +127,9 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
         self.reset()
 
     def get_config(self) -> dict[str, Any]:
-        return {
-            "camera": self.camera,
-            "calibration": self.calibration,
-            "workspace_min": list(self.workspace_min),
-            "workspace_max": list(self.workspace_max),
-            "num_points": self.num_points,
-            "max_depth_m": self.max_depth_m,
-            "dataset_depth_unit": self.dataset_depth_unit,
-            "max_fps_input_points": self.max_fps_input_points,
-            "target_points": self.target_points,
-            "outlier_min_points": self.outlier_min_points,
-            "outlier_voxel_m": self.outlier_voxel_m,
-            "use_mask": self.use_mask,
-            "cache_frames": self.cache_frames,
-            "fault_reuse_s": self.fault_reuse_s,
-            "fps": self.fps,
-        }
+        """The step's fields: its :class:`~lerobot_attention_dp3.settings.PointCloudSettings` and its
+        own four."""
+        return asdict(self)
 
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
@@ -534,8 +489,8 @@ class AttentionDP3ObservationProcessorStep(ObservationProcessorStep):
 
 
 @dataclass
-@ProcessorStepRegistry.register(name="attention_dp3_segmentation_processor")
-class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
+@ProcessorStepRegistry.register(name=SEGMENTATION_STEP)
+class AttentionDP3SegmentationProcessorStep(MaskSettings, ObservationProcessorStep):
     """Writes ``observation.images.<camera>_mask`` from a segmenter, or leaves the observation's mask.
 
     ``mask_source``: ``observation`` (the mask comes with the observation: an annotated dataset or a
@@ -566,17 +521,13 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
     """
 
     camera: str = "front"
-    mask_source: str = "observation"
-    segmenter: dict[str, Any] = field(default_factory=dict)
-    prompt: str | None = None
     n_obs_steps: int = 2
     n_action_steps: int = 8
     fault_reuse_s: float = 1.0
     fps: float = 30.0
 
     def __post_init__(self):
-        if self.mask_source not in MASK_SOURCES:
-            raise ValueError(f"mask_source={self.mask_source!r}: choose one of {MASK_SOURCES}.")
+        self.check_mask()
         self.rgb_key = camera_keys(self.camera).rgb
         self.mask_key = camera_keys(self.camera).mask
         self._segmenter = None
@@ -602,16 +553,8 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
         return 0 if self._segmenter is None else self._segmenter.errors
 
     def get_config(self) -> dict[str, Any]:
-        return {
-            "camera": self.camera,
-            "mask_source": self.mask_source,
-            "segmenter": dict(self.segmenter),
-            "prompt": self.prompt,
-            "n_obs_steps": self.n_obs_steps,
-            "n_action_steps": self.n_action_steps,
-            "fault_reuse_s": self.fault_reuse_s,
-            "fps": self.fps,
-        }
+        """The step's fields: its :class:`~lerobot_attention_dp3.settings.MaskSettings` and its own."""
+        return asdict(self)
 
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
@@ -723,44 +666,8 @@ class AttentionDP3SegmentationProcessorStep(ObservationProcessorStep):
                 raise SegmentationError(f"{reason}. {NO_SAFETY_STEPS}") from error
 
 
-def segmentation_step_config(config: AttentionDP3Config) -> dict[str, Any]:
-    """The segmentation step's settings, derived from the policy config (their one owner)."""
-    return {
-        "camera": config.camera,
-        "mask_source": config.mask_source if config.uses_attention else "observation",
-        "segmenter": dict(config.segmenter),
-        "prompt": config.prompt,
-        "n_obs_steps": config.n_obs_steps,
-        "n_action_steps": config.n_action_steps,
-        "fault_reuse_s": config.fault_reuse_s,
-        "fps": config.safety_fps,
-    }
-
-
-def observation_step_config(config: AttentionDP3Config) -> dict[str, Any]:
-    """The observation step's settings, derived from the policy config (their one owner): the camera
-    calibration, the workspace crop and the point count."""
-    return {
-        "camera": config.camera,
-        "calibration": config.calibration,
-        "workspace_min": list(config.workspace_min),
-        "workspace_max": list(config.workspace_max),
-        "num_points": config.num_points,
-        "max_depth_m": config.max_depth_m,
-        "dataset_depth_unit": config.dataset_depth_unit,
-        "max_fps_input_points": config.max_fps_input_points,
-        "target_points": config.target_points,
-        "outlier_min_points": config.outlier_min_points,
-        "outlier_voxel_m": config.outlier_voxel_m,
-        "use_mask": config.uses_attention,
-        "cache_frames": config.point_cloud_cache_frames,
-        "fault_reuse_s": config.fault_reuse_s,
-        "fps": config.safety_fps,
-    }
-
-
 def make_attention_dp3_pre_post_processors(
-    config: AttentionDP3Config,
+    config: DP3Config,
     dataset_stats: dict[str, dict[str, Tensor]] | None = None,
 ) -> tuple[
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
@@ -769,8 +676,8 @@ def make_attention_dp3_pre_post_processors(
     """The ``attention_dp3`` pipelines: LeRobot's default steps with the observation step before the
     normalizer."""
     steps = make_default_policy_processor_steps(config, dataset_stats)
-    segmentation_step = AttentionDP3SegmentationProcessorStep(**segmentation_step_config(config))
-    observation_step = AttentionDP3ObservationProcessorStep(**observation_step_config(config))
+    segmentation_step = AttentionDP3SegmentationProcessorStep(**config.segmentation_step_settings())
+    observation_step = AttentionDP3ObservationProcessorStep(**config.observation_step_settings())
     # Rollout safety needs joint-position actions ("hold" sends the measured joint positions): the
     # dataset's feature names say so, not the shapes (a 6-d end-effector action has a 6-d state too).
     guard, action_safety = None, None
@@ -798,7 +705,7 @@ def make_attention_dp3_pre_post_processors(
 
 
 def make_dp3_pre_post_processors(
-    config: AttentionDP3Config,
+    config: DP3Config,
     dataset_stats: dict[str, dict[str, Tensor]] | None = None,
 ) -> tuple[
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],

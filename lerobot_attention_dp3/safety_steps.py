@@ -85,8 +85,8 @@ from lerobot.processor import (
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 
-from .configuration_attention_dp3 import camera_keys
 from .faults import SAFETY_CHANNEL_KEY, log_to_rerun
+from .keys import camera_keys
 
 logger = logging.getLogger(__name__)
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from lerobot_attention_dp3 import AttentionDP3Config
-from lerobot_attention_dp3.configuration_attention_dp3 import camera_keys
+from lerobot_attention_dp3.keys import camera_keys
 from lerobot_attention_dp3.perception.segmentation import HsvSegmenter
 from lerobot_attention_dp3.tools import annotate
 from lerobot_attention_dp3.tools.annotate import AnnotationError, annotate_dataset, main

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from lerobot_attention_dp3 import AttentionDP3Config, AttentionDP3Policy, DP3Config, DP3Policy
-from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
 from lerobot_attention_dp3.inference import FiLMEncoder
+from lerobot_attention_dp3.keys import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
 from lerobot_attention_dp3.perception import geometry
 from tests.test_inference import inference_unet
 from tests.test_modeling import ACTION_DIM, batch, config

@@ -1,9 +1,9 @@
 """The LeRobot 0.6.1 dataset backport: samples identical to stock LeRobot's, fewer images decoded, the
-version and shape guards, the off switch, the one log line, and DataLoader workers started with spawn."""
+version and shape guards, the off switch, and DataLoader workers started with spawn. (Where it is
+installed, and its log line: tests/test_point_cloud_cache.py.)"""
 
 from __future__ import annotations
 
-import logging
 import pickle
 import subprocess
 import sys
@@ -15,12 +15,11 @@ from lerobot.datasets import LeRobotDataset, lerobot_dataset
 from lerobot.datasets.dataset_reader import DatasetReader
 from lerobot.datasets.factory import resolve_delta_timestamps
 
-import lerobot_attention_dp3  # noqa: F401  (applies the backport, as for every user of the plugin)
 from lerobot_attention_dp3 import AttentionDP3Config, lerobot_backports
 from lerobot_attention_dp3.lerobot_backports import (
     DATASET_BACKPORT_ENV,
     ColumnViewDatasetReader,
-    apply_dataset_query_backport,
+    backport_unavailable,
 )
 
 REPO_ID = "local/synthetic_rgbd"
@@ -38,19 +37,25 @@ def policy_delta_timestamps(meta) -> dict[str, list[float]]:
 
 def make(root, reader_cls, monkeypatch, **kwargs) -> LeRobotDataset:
     """A LeRobotDataset built with ``reader_cls`` as its reader class (LeRobot's or the backport's)."""
+    delta = policy_delta_timestamps(LeRobotDataset(REPO_ID, root=root).meta)
     monkeypatch.setattr(lerobot_dataset, "DatasetReader", reader_cls)
-    meta = LeRobotDataset(REPO_ID, root=root).meta
-    dataset = LeRobotDataset(REPO_ID, root=root, delta_timestamps=policy_delta_timestamps(meta), **kwargs)
+    dataset = LeRobotDataset(REPO_ID, root=root, delta_timestamps=delta, **kwargs)
     assert type(dataset.reader) is reader_cls
     return dataset
+
+
+@pytest.fixture
+def fresh_version_check():
+    """The LeRobot checks are cached per process: clear them around a test that fakes LeRobot."""
+    lerobot_backports._why_not_applicable.cache_clear()
+    yield
+    lerobot_backports._why_not_applicable.cache_clear()
 
 
 def test_active_on_lerobot_0_6_1():
     if metadata.version("lerobot") != "0.6.1":
         pytest.skip(f"LeRobot {metadata.version('lerobot')} installed; the backport targets 0.6.1")
-    # The package installs the point-cloud cache's reader over the backport's.
-    assert issubclass(lerobot_dataset.DatasetReader, ColumnViewDatasetReader)
-    assert apply_dataset_query_backport() is True  # applying again changes nothing
+    assert backport_unavailable() is None
 
 
 @pytest.mark.parametrize("episodes", [None, [0, 2]], ids=["all_episodes", "episode_subset"])
@@ -97,45 +102,27 @@ def test_views_follow_a_reloaded_hf_dataset(synthetic_dataset, monkeypatch):
 
 
 def test_env_var_turns_it_off(synthetic_dataset, monkeypatch, decodes):
-    monkeypatch.setattr(lerobot_dataset, "DatasetReader", DatasetReader)  # as before the package import
     monkeypatch.setenv(DATASET_BACKPORT_ENV, "0")
-    assert apply_dataset_query_backport() is False
-    assert lerobot_dataset.DatasetReader is DatasetReader
-    meta = LeRobotDataset(REPO_ID, root=synthetic_dataset).meta
-    dataset = LeRobotDataset(REPO_ID, root=synthetic_dataset, delta_timestamps=policy_delta_timestamps(meta))
-    assert type(dataset.reader) is DatasetReader
+    assert DATASET_BACKPORT_ENV in backport_unavailable()
+    dataset = make(synthetic_dataset, ColumnViewDatasetReader, monkeypatch)
     decodes[0] = 0
     dataset[5]
-    assert decodes[0] == IMAGE_KEYS * (1 + 3 * 2 + 2 + 16)
+    assert decodes[0] == IMAGE_KEYS * (1 + 3 * 2 + 2 + 16)  # LeRobot's own query path
     monkeypatch.setenv(DATASET_BACKPORT_ENV, "1")
-    assert apply_dataset_query_backport() is True
-    assert lerobot_dataset.DatasetReader is ColumnViewDatasetReader
+    decodes[0] = 0
+    dataset[5]
+    assert decodes[0] == IMAGE_KEYS * (1 + 2)
 
 
 @pytest.mark.parametrize("version", ["0.6.2", "0.7.0", "0.6.2.dev0"])
-def test_newer_lerobot_is_left_alone(monkeypatch, version):
-    monkeypatch.setattr(lerobot_dataset, "DatasetReader", DatasetReader)
+def test_newer_lerobot_is_left_alone(monkeypatch, fresh_version_check, version):
     monkeypatch.setattr(lerobot_backports.metadata, "version", lambda name: version)
-    assert apply_dataset_query_backport() is False
-    assert lerobot_dataset.DatasetReader is DatasetReader
+    assert "newer than 0.6.1" in backport_unavailable()
 
 
-def test_reshaped_query_method_is_left_alone(monkeypatch):
-    monkeypatch.setattr(lerobot_dataset, "DatasetReader", DatasetReader)
+def test_reshaped_query_method_is_left_alone(monkeypatch, fresh_version_check):
     monkeypatch.setattr(DatasetReader, "_query_hf_dataset", lambda self, query_indices, columns: {})
-    assert apply_dataset_query_backport() is False
-    assert lerobot_dataset.DatasetReader is DatasetReader
-
-
-def test_logged_once_at_info(synthetic_dataset, monkeypatch, caplog):
-    monkeypatch.setattr(lerobot_backports, "_announced", False)
-    with caplog.at_level(logging.INFO, logger=lerobot_backports.__name__):
-        make(synthetic_dataset, ColumnViewDatasetReader, monkeypatch)
-        make(synthetic_dataset, ColumnViewDatasetReader, monkeypatch)
-    records = [r for r in caplog.records if r.name == lerobot_backports.__name__]
-    assert len(records) == 1 and records[0].levelno == logging.INFO
-    message = records[0].getMessage()
-    assert "every policy" in message and f"{DATASET_BACKPORT_ENV}=0" in message and "#2895" in message
+    assert "_query_hf_dataset" in backport_unavailable()
 
 
 def test_a_spawned_worker_uses_the_backport(synthetic_dataset, monkeypatch, tmp_path):
@@ -158,8 +145,7 @@ def test_a_spawned_worker_uses_the_backport(synthetic_dataset, monkeypatch, tmp_
         timeout=300,
     )
     assert proc.returncode == 0, proc.stderr.decode()[-3000:]
-    # The unpickled reader is the backport's; importing it imports the package, which installs the
-    # point-cloud cache's reader (a subclass of the backport's) for datasets made later.
-    assert proc.stdout.decode().split() == ["ColumnViewDatasetReader", "PointCloudCacheDatasetReader"]
+    # The unpickled reader is the backport's; importing it imports the package, which installs nothing.
+    assert proc.stdout.decode().split() == ["ColumnViewDatasetReader", "DatasetReader"]
     sample = torch.load(out_file)
     assert all(torch.equal(sample[k], v) for k, v in expected.items() if isinstance(v, torch.Tensor))

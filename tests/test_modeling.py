@@ -6,7 +6,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_attention_dp3 import AttentionDP3Config, AttentionDP3Policy, DP3Config, DP3Policy
 from lerobot_attention_dp3.augmentation import FieldAugmentation
-from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
+from lerobot_attention_dp3.keys import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
 from lerobot_attention_dp3.modeling_attention_dp3 import (
     CheckpointMismatchError,
     GatedFieldPooling,
@@ -218,7 +218,7 @@ def test_fields_change_the_conditioning_but_dp3_ignores_them():
         attn.model._prepare_global_conditioning(b1), attn.model._prepare_global_conditioning(b2)
     )
     dp3 = DP3Policy(config(DP3Config))
-    assert dp3.model.field_encoder is None
+    assert not any("field" in name for name, _ in dp3.model.named_modules())
     assert torch.equal(dp3.model._prepare_global_conditioning(b1), dp3.model._prepare_global_conditioning(b2))
 
 
@@ -563,7 +563,7 @@ def test_config_validates_itself(kwargs, message):
 
 
 def test_dp3_rejects_fields_and_features_are_checked():
-    with pytest.raises(ValueError, match="attention_dp3"):
+    with pytest.raises(TypeError, match="fields"):  # dp3 has no attention settings at all
         DP3Config(fields=["T"], device="cpu")
     cfg = config()
     del cfg.input_features["observation.images.front_mask"]

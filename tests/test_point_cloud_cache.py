@@ -13,21 +13,17 @@ import sys
 
 import pytest
 import torch
-from lerobot.datasets import LeRobotDataset, lerobot_dataset
+from lerobot.datasets import LeRobotDataset
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from lerobot_attention_dp3 import AttentionDP3Config, DP3Config, point_cloud_cache
-from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
+from lerobot_attention_dp3.keys import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
 from lerobot_attention_dp3.point_cloud_cache import (
     CACHE_ATTRIBUTE,
-    PointCloudCacheDatasetReader,
     cache_key,
 )
-from lerobot_attention_dp3.processor_attention_dp3 import (
-    AttentionDP3ObservationProcessorStep,
-    observation_step_config,
-)
+from lerobot_attention_dp3.processor_attention_dp3 import AttentionDP3ObservationProcessorStep
 
 REPO_ID = "local/synthetic_rgbd"
 CAMERA_KEYS = ["observation.images.front", "observation.images.front_depth", "observation.images.front_mask"]
@@ -44,8 +40,8 @@ def config(root, cache_dir, cls=AttentionDP3Config, **overrides):
 
 
 def training_setup(root, cfg, episodes=None):
-    """What lerobot-train builds: the dataset with the policy's delta timestamps, the policy (given the
-    dataset's metadata) and the preprocessor."""
+    """What lerobot-train builds: the dataset with the policy's delta timestamps (reading them prepares
+    the cache), the policy (given the dataset's metadata) and the preprocessor."""
     delta = resolve_delta_timestamps(cfg, LeRobotDataset(REPO_ID, root=root).meta)
     dataset = LeRobotDataset(REPO_ID, root=root, delta_timestamps=delta, episodes=episodes)
     policy = make_policy(cfg, ds_meta=dataset.meta)
@@ -57,8 +53,32 @@ def batch(dataset, indices=INDICES):
     return torch.utils.data.default_collate([dataset[i] for i in indices])
 
 
-def test_the_plugin_reader_is_installed_over_the_backport():
-    assert lerobot_dataset.DatasetReader is PointCloudCacheDatasetReader
+def test_importing_patches_nothing_and_training_installs_the_reader_once(synthetic_dataset):
+    """Importing the plugin leaves LeRobot's reader; reading a plugin config's delta indices (lerobot-train,
+    right before it creates the dataset) installs the cache reader, over the backport, with one log line."""
+    probe = (
+        "import logging, sys\n"
+        "logging.basicConfig(level=logging.INFO, stream=sys.stdout, format='LOG %(name)s: %(message)s')\n"
+        "import lerobot_attention_dp3\n"
+        "from lerobot.datasets import lerobot_dataset\n"
+        "from lerobot.datasets.factory import resolve_delta_timestamps\n"
+        "print(lerobot_dataset.DatasetReader.__name__)\n"
+        "meta = lerobot_dataset.LeRobotDataset('local/synthetic_rgbd', root=sys.argv[1]).meta\n"
+        "for _ in range(2):\n"
+        "    resolve_delta_timestamps(lerobot_attention_dp3.DP3Config(device='cpu'), meta)\n"
+        "print(*[c.__name__ for c in lerobot_dataset.DatasetReader.__mro__[:3]])\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", probe, str(synthetic_dataset)], capture_output=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr.decode()[-3000:]
+    lines = [line for line in proc.stdout.decode().splitlines() if not line.startswith("LOG lerobot.")]
+    assert [line.split(":")[0] for line in lines] == [
+        "DatasetReader",
+        "LOG lerobot_attention_dp3.point_cloud_cache",
+        "PointCloudCacheDatasetReader ColumnViewDatasetReader DatasetReader",
+    ]
+    assert "point_cloud_cache=false" in lines[1] and "#2895" in lines[1]
     assert point_cloud_cache.reader_unavailable() is None
 
 
@@ -114,7 +134,7 @@ def test_a_second_run_reloads_the_cache(synthetic_dataset, tmp_path, caplog):
 
 def step_for(root, **overrides):
     cfg = config(root, "unused", **overrides)
-    return AttentionDP3ObservationProcessorStep(**observation_step_config(cfg))
+    return AttentionDP3ObservationProcessorStep(**cfg.observation_step_settings())
 
 
 def test_key_follows_every_setting_that_changes_a_frame(synthetic_dataset, tmp_path):
@@ -129,7 +149,7 @@ def test_key_follows_every_setting_that_changes_a_frame(synthetic_dataset, tmp_p
     keys = {cache_key(step_for(synthetic_dataset, **c), synthetic_dataset)[0] for c in changed}
     assert len(keys) == len(changed) and base not in keys
     dp3_step = AttentionDP3ObservationProcessorStep(
-        **observation_step_config(config(synthetic_dataset, "unused", DP3Config))
+        **config(synthetic_dataset, "unused", DP3Config).observation_step_settings()
     )
     assert cache_key(dp3_step, synthetic_dataset)[0] != base
     # Another calibration, and the same dataset with one file changed.
@@ -163,14 +183,14 @@ def test_building_draws_no_random_numbers(synthetic_dataset, tmp_path):
     meta = LeRobotDataset(REPO_ID, root=synthetic_dataset).meta
     cfg = config(synthetic_dataset, tmp_path)
     state = torch.get_rng_state()
-    cache = point_cloud_cache.attach_point_cloud_cache(cfg, meta, step_for(synthetic_dataset))
+    cache = point_cloud_cache.attach_point_cloud_cache(cfg, meta)
     assert cache is not None and cache.num_frames == 36
     assert torch.equal(torch.get_rng_state(), state)
 
 
 def test_a_policy_built_without_a_dataset_attaches_nothing(synthetic_dataset, tmp_path):
     cfg = config(synthetic_dataset, tmp_path)
-    assert point_cloud_cache.attach_point_cloud_cache(cfg, None, step_for(synthetic_dataset)) is None
+    assert point_cloud_cache.attach_point_cloud_cache(cfg, None) is None
     assert not any(tmp_path.iterdir())
 
 

@@ -5,8 +5,8 @@ import pytest
 import torch
 from lerobot.processor import PolicyProcessorPipeline, TransitionKey
 
-from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
 from lerobot_attention_dp3.faults import SAFETY_CHANNEL_KEY
+from lerobot_attention_dp3.keys import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
 from lerobot_attention_dp3.perception.segmentation import SegmentationError, Segmenter
 from lerobot_attention_dp3.processor_attention_dp3 import (
     AttentionDP3ObservationProcessorStep,

@@ -212,8 +212,7 @@ def assert_same_numbers(actual, expected, where: str = "calibration") -> None:
 def check_checkpoint(pretrained: Path, policy_type: str, calibration: dict) -> dict[str, torch.Tensor]:
     """The layout and content of one ``pretrained_model/`` directory; returns its weights."""
     from lerobot.configs import PreTrainedConfig
-
-    from lerobot_attention_dp3.modeling_attention_dp3 import AttentionDP3Model
+    from lerobot.policies.factory import get_policy_class
 
     for name in ("config.json", "model.safetensors", "live_model.safetensors", "policy_preprocessor.json",
                  "policy_postprocessor.json", "train_config.json"):
@@ -226,7 +225,10 @@ def check_checkpoint(pretrained: Path, policy_type: str, calibration: dict) -> d
     assert config["workspace_min"] == WORKSPACE_MIN and config["workspace_max"] == WORKSPACE_MAX
     assert config["num_points"] == NUM_POINTS
     assert config["down_dims"] == [16, 32, 64]
-    assert config["fields"] == (["T", "I", "B"] if policy_type == "attention_dp3" else [])
+    if policy_type == "attention_dp3":
+        assert config["fields"] == ["T", "I", "B"]
+    else:  # dp3 has no attention settings
+        assert "fields" not in config and "mask_source" not in config
 
     # The EMA weights in model.safetensors (what rollout and the Hub load) and the live weights in
     # live_model.safetensors (what --resume trains on), each under `model.`, exactly the modules a
@@ -240,7 +242,8 @@ def check_checkpoint(pretrained: Path, policy_type: str, calibration: dict) -> d
     # (ee_x, ...), not joint positions, so no rollout safety steps are added below (tests/test_safety.py).
     assert loaded_config.action_names == loaded_config.state_names == STATE_NAMES
     assert not loaded_config.commands_joint_positions
-    expected = {"model." + k: v.shape for k, v in AttentionDP3Model(loaded_config).state_dict().items()}
+    model = get_policy_class(policy_type).model_class(loaded_config)
+    expected = {"model." + k: v.shape for k, v in model.state_dict().items()}
     assert {k: v.shape for k, v in weights.items()} == expected
     assert {k: v.shape for k, v in live.items()} == expected
     assert all(torch.isfinite(v).all() for w in (weights, live) for v in w.values() if v.is_floating_point())
@@ -535,7 +538,7 @@ def test_checkpoint_is_self_contained(trained, rollout_inputs, calibration_file,
 def test_resume_continues_to_more_steps(trained, followups, calibration_reference):
     run = followups["resume"]
     # train_config.json still names the deleted calibration file; the stored calibration is used.
-    assert "not found; using the calibration stored in the config" in run.log
+    assert "not found; using the calibration stored in the policy config" in run.log
     assert logged_steps(run.log) == list(range(STEPS + 1, RESUME_STEPS + 1)), run.log[-3000:]
     assert all(math.isfinite(x) for x in logged_losses(run.log))
     last = (run.output_dir / "checkpoints" / "last").resolve()

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from lerobot_attention_dp3.calibrate.geometry import project
-from lerobot_attention_dp3.configuration_attention_dp3 import camera_keys
+from lerobot_attention_dp3.keys import camera_keys
 from lerobot_attention_dp3.perception.calibration import CalibrationError, CameraCalibration
 
 # Points closer to the camera plane than this (metres) are not drawn (projection is undefined behind it).

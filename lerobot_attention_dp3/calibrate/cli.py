@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_attention_dp3.calibrate import charuco, check, handeye
+from lerobot_attention_dp3.calibrate.realsense import read_connected_realsense
 from lerobot_attention_dp3.perception.calibration import CalibrationError, CameraCalibration, CameraIntrinsics
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -114,8 +115,6 @@ def _cmd_intrinsics(args: argparse.Namespace) -> None:
 
 
 def _cmd_realsense(args: argparse.Namespace) -> None:
-    from lerobot_attention_dp3.calibrate.realsense import read_connected_realsense
-
     calib = read_connected_realsense(
         args.serial, args.width, args.height, args.fps, args.camera, args.zero_unsupported_distortion
     )

@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..configuration_attention_dp3 import INFERENCE_DTYPES
+from ..settings import INFERENCE_DTYPES
 from .gemm import PACKED_GEMMS, GemmInference
 
 logger = logging.getLogger(__name__)

@@ -36,7 +36,7 @@ import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from tqdm import tqdm
 
-from lerobot_attention_dp3.configuration_attention_dp3 import camera_keys
+from lerobot_attention_dp3.keys import camera_keys
 from lerobot_attention_dp3.sim.env import (
     ACTION_SPACES,
     DEFAULT_ACTION_SPACE,

@@ -37,7 +37,7 @@ import pyarrow.parquet as pq
 import torch
 from tqdm import tqdm
 
-from lerobot_attention_dp3.configuration_attention_dp3 import camera_keys
+from lerobot_attention_dp3.keys import camera_keys
 from lerobot_attention_dp3.perception.segmentation import (
     DEFAULT_DETECTOR,
     DEFAULT_SAM,

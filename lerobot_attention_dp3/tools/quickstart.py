@@ -15,8 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from lerobot.configs import PreTrainedConfig
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-from ..configuration_attention_dp3 import camera_keys
+from ..keys import camera_keys
+from .synthetic import Scene, expert_episode, make_calibration, make_dataset, render
 
 WORKSPACE_MIN = [0.0, -0.3, 0.002]
 WORKSPACE_MAX = [0.45, 0.3, 0.3]
@@ -51,13 +54,6 @@ def train_command(
 def query_checkpoint(checkpoint: Path, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Load a checkpoint like ``lerobot-rollout`` does and act on a new scene; returns (action, expert
     action)."""
-    from lerobot.configs import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-
-    import lerobot_attention_dp3  # noqa: F401  (registers the policy types and the processor step)
-
-    from .synthetic import Scene, expert_episode, make_calibration, render
-
     config = PreTrainedConfig.from_pretrained(checkpoint)
     policy = get_policy_class(config.type).from_pretrained(checkpoint)
     preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
@@ -66,13 +62,13 @@ def query_checkpoint(checkpoint: Path, seed: int) -> tuple[np.ndarray, np.ndarra
     scene = Scene.sample(rng, num_distractors=2)
     frame = render(scene, calib)
     states, actions = expert_episode(scene, rng, length=24)
-    cam = camera_keys(calib.camera).rgb
+    cam = camera_keys(calib.camera)
     observation = {
-        cam: torch.from_numpy(frame["rgb"]).permute(2, 0, 1)[None].float() / 255,
-        f"{cam}_depth": (
+        cam.rgb: torch.from_numpy(frame["rgb"]).permute(2, 0, 1)[None].float() / 255,
+        cam.depth: (
             torch.from_numpy(frame["depth"].astype(np.int32)).to(torch.uint16).permute(2, 0, 1)[None]
         ),
-        f"{cam}_mask": torch.from_numpy(frame["mask"]).permute(2, 0, 1)[None].float() / 255,
+        cam.mask: torch.from_numpy(frame["mask"]).permute(2, 0, 1)[None].float() / 255,
         "observation.state": torch.from_numpy(states[0])[None],
         "task": ["pick up the magenta cube"],
     }
@@ -91,8 +87,6 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--unet-preset", default="small")
     args = parser.parse_args(argv)
-
-    from .synthetic import make_dataset
 
     output = Path(args.output).resolve()
     dataset = output / "dataset"

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ..configuration_attention_dp3 import camera_keys
+from ..keys import camera_keys
 from ..perception.calibration import CameraCalibration, CameraIntrinsics
 
 TASK = "pick up the magenta cube"
@@ -150,17 +150,17 @@ def expert_episode(scene: Scene, rng: np.random.Generator, length: int) -> tuple
 
 def features(calib: CameraCalibration) -> dict:
     """LeRobot feature spec of the dataset (the plugin's keys for camera ``calib.camera``)."""
-    cam = camera_keys(calib.camera).rgb
+    cam = camera_keys(calib.camera)
     names = ["height", "width", "channels"]
     return {
-        cam: {"dtype": "image", "shape": (calib.color.height, calib.color.width, 3), "names": names},
-        f"{cam}_depth": {
+        cam.rgb: {"dtype": "image", "shape": (calib.color.height, calib.color.width, 3), "names": names},
+        cam.depth: {
             "dtype": "image",
             "shape": (calib.depth.height, calib.depth.width, 1),
             "names": names,
             "info": {"is_depth_map": True},
         },
-        f"{cam}_mask": {
+        cam.mask: {
             "dtype": "image",
             "shape": (calib.color.height, calib.color.width, 3),
             "names": names,
@@ -198,7 +198,7 @@ def make_dataset(
         repo_id, FPS, features=features(calib), root=partial, robot_type="synthetic", use_videos=False
     )
     rng = np.random.default_rng(seed)
-    cam = camera_keys(calib.camera).rgb
+    cam = camera_keys(calib.camera)
     for _ in tqdm(range(num_episodes), desc="synthetic episodes", unit="episode"):
         scene = Scene.sample(rng, num_distractors)
         frame = render(scene, calib)
@@ -206,9 +206,9 @@ def make_dataset(
         for state, action in zip(states, actions, strict=True):
             dataset.add_frame(
                 {
-                    cam: frame["rgb"],
-                    f"{cam}_depth": frame["depth"],
-                    f"{cam}_mask": frame["mask"],
+                    cam.rgb: frame["rgb"],
+                    cam.depth: frame["depth"],
+                    cam.mask: frame["mask"],
                     "observation.state": state,
                     "action": action,
                     "task": TASK,

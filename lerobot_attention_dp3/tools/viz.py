@@ -52,13 +52,23 @@ try:
     import rerun.blueprint as rrb
 except ImportError as e:  # pragma: no cover - depends on the installed extras
     raise ImportError("The rerun view needs rerun-sdk: install the viz extra ([viz]).") from e
+from lerobot.configs import PreTrainedConfig
+from lerobot.configs.types import FeatureType
+from lerobot.datasets import LeRobotDataset
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.utils.constants import OBS_STATE
+from lerobot.utils.feature_utils import dataset_to_policy_features
 from matplotlib import colormaps
 
-from ..configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD, camera_keys
+from ..configuration_attention_dp3 import AttentionDP3Config, DP3Config
+from ..keys import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD, camera_keys
 from ..perception.calibration import CameraCalibration, CameraIntrinsics
 from ..perception.geometry import FIELD_NAMES
-from ..processor_attention_dp3 import DEPTH_UNITS_M, AttentionDP3ObservationProcessorStep
+from ..processor_attention_dp3 import (
+    AttentionDP3ObservationProcessorStep,
+    make_attention_dp3_pre_post_processors,
+)
+from ..settings import DEPTH_UNITS_M
 
 APPLICATION_ID = "lerobot_attention_dp3"
 WORLD = "world"
@@ -437,9 +447,6 @@ def _parse_frames(text: str | None, length: int) -> range:
 
 def _load_policy(checkpoint: str, device: str | None):
     """The checkpoint's policy, preprocessor and postprocessor, as ``lerobot-rollout`` loads them."""
-    from lerobot.configs import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-
     config = PreTrainedConfig.from_pretrained(checkpoint)
     overrides: dict[str, Any] = {}
     if device is not None:
@@ -456,12 +463,6 @@ def _load_policy(checkpoint: str, device: str | None):
 
 def _dataset_preprocessor(args: argparse.Namespace, dataset: Any):
     """Without a checkpoint: the pipeline a new policy trained on this dataset would use."""
-    from lerobot.configs.types import FeatureType
-    from lerobot.utils.feature_utils import dataset_to_policy_features
-
-    from ..configuration_attention_dp3 import AttentionDP3Config, DP3Config
-    from ..processor_attention_dp3 import make_attention_dp3_pre_post_processors
-
     if args.calibration_file is None or args.workspace_min is None or args.workspace_max is None:
         raise SystemExit(
             "Without --checkpoint, pass --calibration-file and the workspace box (--workspace-min X Y Z "
@@ -536,10 +537,6 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.output is None and not args.spawn:
         parser.error("pass --output view.rrd, --spawn, or both")
-
-    from lerobot.datasets import LeRobotDataset
-
-    import lerobot_attention_dp3  # noqa: F401  (registers the policy types and the processor step)
 
     dataset = LeRobotDataset(args.dataset_repo_id, root=args.dataset_root, episodes=[args.episode])
     frames = _parse_frames(args.frames, len(dataset))

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
-from lerobot_attention_dp3.robot.configure import load_checkpoint_config
+from lerobot_attention_dp3.robot.checkpoint import load_checkpoint_config
 from lerobot_attention_dp3.sim.delayed import EXECUTIONS, DelayedArmPolicy
 from lerobot_attention_dp3.sim.env import FPS
 from lerobot_attention_dp3.sim.evaluate import evaluate

@@ -20,8 +20,7 @@ from unittest.mock import MagicMock, patch
 import numpy as np
 
 from lerobot_attention_dp3.perception.calibration import CameraCalibration, CameraIntrinsics
-from lerobot_attention_dp3.robot.configure import configure_checkpoint
-from lerobot_attention_dp3.robot.safety import add_safety_to_checkpoint
+from lerobot_attention_dp3.robot.checkpoint import add_safety_to_checkpoint, configure_checkpoint
 from lerobot_attention_dp3.safety_steps import ACTION_STEP
 from lerobot_attention_dp3.tools.synthetic import TASK, Scene, make_calibration, render
 

@@ -69,3 +69,13 @@ def test_bad_calibrations_name_the_field(edit, message):
     edit(d)
     with pytest.raises(CalibrationError, match=message):
         CameraCalibration.from_dict(d)
+
+
+def test_require_camera_names_both_cameras_and_the_fix():
+    calib = make_calibration(160, 120, camera="wrist")
+    calib.require_camera("wrist", "in the policy config")
+    with pytest.raises(ValueError, match="Calibration in the policy config: ") as raised:
+        calib.require_camera("front", "in the policy config")
+    message = str(raised.value)
+    assert "camera 'wrist'" in message and "camera 'front'" in message
+    assert "calibration file of camera 'front'" in message and "--policy.camera=wrist" in message

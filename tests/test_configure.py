@@ -11,10 +11,8 @@ from lerobot_attention_dp3 import AttentionDP3Policy
 from lerobot_attention_dp3.modeling_attention_dp3 import CheckpointMismatchError
 from lerobot_attention_dp3.processor_attention_dp3 import (
     make_attention_dp3_pre_post_processors,
-    observation_step_config,
-    segmentation_step_config,
 )
-from lerobot_attention_dp3.robot.configure import (
+from lerobot_attention_dp3.robot.checkpoint import (
     OBSERVATION_STEP,
     SEGMENTATION_STEP,
     configure_checkpoint,
@@ -110,8 +108,8 @@ def test_saved_steps_are_derived_from_the_config(tmp_path):
     assert owner.input_features[owner.depth_key].shape == (1, new.depth.height, new.depth.width)
     pipeline = json.loads((out / "policy_preprocessor.json").read_text())
     steps = {s["registry_name"]: s["config"] for s in pipeline["steps"]}
-    assert steps[OBSERVATION_STEP] == json.loads(json.dumps(observation_step_config(owner)))
-    assert steps[SEGMENTATION_STEP] == json.loads(json.dumps(segmentation_step_config(owner)))
+    assert steps[OBSERVATION_STEP] == json.loads(json.dumps(owner.observation_step_settings()))
+    assert steps[SEGMENTATION_STEP] == json.loads(json.dumps(owner.segmentation_step_settings()))
 
 
 def test_a_workspace_changed_after_training_is_refused_at_load(tmp_path):

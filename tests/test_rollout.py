@@ -93,7 +93,7 @@ def test_checkpoint_has_the_safety_steps(checkpoint):
 def test_safety_retune_sets_the_reuse_bounds_of_the_perception_steps(checkpoint, tmp_path):
     import shutil
 
-    from lerobot_attention_dp3.robot.configure import OBSERVATION_STEP, SEGMENTATION_STEP
+    from lerobot_attention_dp3.robot.checkpoint import OBSERVATION_STEP, SEGMENTATION_STEP
     from lerobot_attention_dp3.robot.safety import main as safety_main
 
     def perception(folder):

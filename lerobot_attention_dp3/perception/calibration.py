@@ -244,5 +244,18 @@ class CameraCalibration:
         )
         return cls.from_dict(data, source=str(path))
 
+    def require_camera(self, camera: str, where: str) -> None:
+        """Raise ``ValueError`` unless this calibration is of camera ``camera``, the camera the policy reads.
+
+        ``where`` names the calibration in the message, as ``source`` does in :meth:`from_dict` (a file
+        path, ``"in the policy config"``).
+        """
+        if self.camera != camera:
+            raise ValueError(
+                f"Calibration {where}: it is for camera '{self.camera}' but the policy reads camera "
+                f"'{camera}'. Pass the calibration file of camera '{camera}', or set "
+                f"--policy.camera={self.camera}."
+            )
+
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")

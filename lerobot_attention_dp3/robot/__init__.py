@@ -1,1 +1,2 @@
-"""Running a checkpoint on a real arm: rollout safety steps, the rollout command, configuring a checkpoint."""
+"""Running a checkpoint on a real arm: editing a saved checkpoint (its camera, mask source and rollout
+safety steps) and the rollout command."""

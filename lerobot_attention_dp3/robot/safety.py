@@ -1,75 +1,23 @@
 """``attention-dp3-safety``: add or retune the rollout safety steps of a saved checkpoint, in place.
 
 The steps themselves (the observation guard and the action safety step, what they do on each fault) are
-:mod:`lerobot_attention_dp3.safety_steps`; this module edits a checkpoint's processor files through
-:func:`lerobot_attention_dp3.robot.configure.write_checkpoint`, which derives them from the config as
-training does.
+:mod:`lerobot_attention_dp3.safety_steps`; the checkpoint is edited by
+:func:`lerobot_attention_dp3.robot.checkpoint.add_safety_to_checkpoint`, which derives them from the config
+as training does.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import logging
-from dataclasses import replace
-from pathlib import Path
-from typing import Any
 
 from ..safety_steps import (
-    ACTION_STEP,
     DEFAULT_FPS,
     DEFAULT_LIMIT_MARGIN,
     DEFAULT_MAX_REPEATED_DEPTH_FRAMES,
     DEFAULT_MAX_REPEATED_RGB_FRAMES,
     DEFAULT_MIN_VALID_DEPTH_FRACTION,
 )
-from .configure import load_checkpoint_config, write_checkpoint
-
-logger = logging.getLogger(__name__)
-
-
-def add_safety_to_checkpoint(
-    checkpoint: str | Path,
-    joint_min: list[float] | None = None,
-    joint_max: list[float] | None = None,
-    limit_margin: float | None = None,
-    max_speed: list[float] | None = None,
-    fps: float | None = None,
-    max_repeated_depth_frames: int | None = None,
-    min_valid_depth_fraction: float | None = None,
-    max_repeated_rgb_frames: int | None = None,
-    fault_reuse_s: float | None = None,
-) -> dict[str, Any]:
-    """Insert (or replace) the two safety steps in a saved ``pretrained_model`` folder, in place.
-
-    Each value given becomes the policy config's ``safety_*`` (or ``fault_reuse_s``) setting; the ones not
-    given keep the checkpoint's. The safety steps, and the segmentation and observation steps (whose
-    reuse bounds count the rollout's ticks at ``fps``), are then derived from the config as training
-    derives them (:func:`lerobot_attention_dp3.robot.configure.write_checkpoint`); limits that neither
-    the arguments nor the config give come from the checkpoint's action statistics (its unnormalizer's
-    state file). Returns the action step's config.
-    """
-    config = load_checkpoint_config(checkpoint)
-    given = {
-        "safety_joint_min": joint_min,
-        "safety_joint_max": joint_max,
-        "safety_limit_margin": limit_margin,
-        "safety_max_speed": max_speed,
-        "safety_fps": fps,
-        "safety_max_repeated_depth_frames": max_repeated_depth_frames,
-        "safety_min_valid_depth_fraction": min_valid_depth_fraction,
-        "safety_max_repeated_rgb_frames": max_repeated_rgb_frames,
-        "fault_reuse_s": fault_reuse_s,
-    }
-    config = replace(config, rollout_safety=True, **{k: v for k, v in given.items() if v is not None})
-    if not config.commands_joint_positions:
-        logger.warning(
-            "%s: the action and state names do not say that the policy commands joint positions; the safety "
-            "steps assume it does (a hold sends the measured joint positions).", checkpoint,
-        )
-    write_checkpoint(checkpoint, config, safety=True)
-    post = json.loads((Path(checkpoint) / "policy_postprocessor.json").read_text())
-    return next(s["config"] for s in post["steps"] if s.get("registry_name") == ACTION_STEP)
+from .checkpoint import add_safety_to_checkpoint
 
 
 def _floats(text: str) -> list[float]:

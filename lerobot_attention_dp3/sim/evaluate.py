@@ -42,12 +42,12 @@ from tqdm import tqdm
 from lerobot_attention_dp3.chunk_schedule import chunk_schedule
 from lerobot_attention_dp3.perception.calibration import CameraCalibration
 from lerobot_attention_dp3.processor_attention_dp3 import observation_is_consumed
-from lerobot_attention_dp3.robot.configure import (
+from lerobot_attention_dp3.robot.checkpoint import (
+    add_safety_to_checkpoint,
     configure_checkpoint,
     load_checkpoint_config,
     write_checkpoint,
 )
-from lerobot_attention_dp3.robot.safety import add_safety_to_checkpoint
 from lerobot_attention_dp3.sim.env import (
     ACTION_SPACES,
     DEFAULT_ACTION_SPACE,

@@ -25,10 +25,10 @@ import numpy as np
 import torch
 from lerobot.processor import TransitionKey
 
-from lerobot_attention_dp3.configuration_attention_dp3 import OBS_POINT_CLOUD, camera_keys
+from lerobot_attention_dp3.keys import OBS_POINT_CLOUD, camera_keys
 from lerobot_attention_dp3.perception import geometry
 from lerobot_attention_dp3.processor_attention_dp3 import AttentionDP3ObservationProcessorStep
-from lerobot_attention_dp3.sim.benchmark import WORKSPACE_MAX, WORKSPACE_MIN
+from lerobot_attention_dp3.sim.benchmark.settings import WORKSPACE_MAX, WORKSPACE_MIN
 from lerobot_attention_dp3.sim.env import DEPTH_UNIT_M, SO101ClutterPickEnv
 from lerobot_attention_dp3.sim.evaluate import EVAL_SEED_BASE, policy_observation
 from lerobot_attention_dp3.sim.perception import PerceptionConfig, RealSenseDepthNoise

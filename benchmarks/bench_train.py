@@ -31,9 +31,9 @@ from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from lerobot_attention_dp3 import AttentionDP3Config, DP3Config
-from lerobot_attention_dp3.configuration_attention_dp3 import FIELD_ENCODERS
 from lerobot_attention_dp3.lerobot_backports import ColumnViewDatasetReader
-from lerobot_attention_dp3.sim.benchmark import WORKSPACE_MAX, WORKSPACE_MIN
+from lerobot_attention_dp3.settings import FIELD_ENCODERS
+from lerobot_attention_dp3.sim.benchmark.settings import WORKSPACE_MAX, WORKSPACE_MIN
 from lerobot_attention_dp3.sim.record import RecordConfig, record_dataset
 from lerobot_attention_dp3.sim.scene import RGBDCameraConfig
 

@@ -20,9 +20,9 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_attention_dp3 import AttentionDP3Config, AttentionDP3Policy, DP3Config, DP3Policy
-from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
+from lerobot_attention_dp3.keys import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
 from lerobot_attention_dp3.perception.geometry import tri_field
-from lerobot_attention_dp3.sim.benchmark import WORKSPACE_MAX, WORKSPACE_MIN
+from lerobot_attention_dp3.sim.benchmark.settings import WORKSPACE_MAX, WORKSPACE_MIN
 from lerobot_attention_dp3.tools.synthetic import make_calibration
 
 ROWS = [

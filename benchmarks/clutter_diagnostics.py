@@ -5,7 +5,8 @@ For the first frame of each evaluation episode (the benchmark's seeds and distra
 - the target's share of the image (ground-truth mask pixels);
 - the colour segmenter's IoU against the ground-truth mask (mask quality of the ``hsv`` condition);
 - how many of the sampled points the mask lifts onto the target (``A_T = 1``), with plain farthest
-  point sampling and with ``target_points=0.25`` (our extension).
+  point sampling and with the ``target_points`` share of the benchmark's ``attn_target_points``
+  (our extension).
 
 With ``--policy-path`` (one or more trained checkpoints) it also measures what the distractors do to
 each checkpoint's observation encoders on the same frames. Every level shows the same cube at the same
@@ -30,10 +31,15 @@ import numpy as np
 import torch
 from lerobot.processor import TransitionKey
 
-from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, camera_keys
+from lerobot_attention_dp3.keys import OBS_ATTENTION_FIELDS, camera_keys
 from lerobot_attention_dp3.perception.segmentation import HsvSegmenter
 from lerobot_attention_dp3.processor_attention_dp3 import AttentionDP3ObservationProcessorStep
-from lerobot_attention_dp3.sim.benchmark import HSV_TARGET, WORKSPACE_MAX, WORKSPACE_MIN
+from lerobot_attention_dp3.sim.benchmark.settings import (
+    HSV_TARGET,
+    TARGET_POINTS,
+    WORKSPACE_MAX,
+    WORKSPACE_MIN,
+)
 from lerobot_attention_dp3.sim.env import SO101ClutterPickEnv
 from lerobot_attention_dp3.sim.evaluate import evaluation_seeds, load_lerobot_policy, policy_observation
 
@@ -103,12 +109,12 @@ def main() -> None:
             calibration=calibration, workspace_min=WORKSPACE_MIN, workspace_max=WORKSPACE_MAX,
             num_points=args.num_points, target_points=share, cache_frames=0,
         )
-        for share in (0.0, 0.25)
+        for share in (0.0, TARGET_POINTS)
     }
     hsv = HsvSegmenter(**HSV_TARGET)
     print(f"{args.episodes} evaluation seeds per level, first frame, {args.num_points} points")
     print("| distractors | target pixels | HSV IoU mean (min) | target points, FPS "
-          "| target points, target_points=0.25 |")
+          f"| target points, target_points={TARGET_POINTS} |")
     print("|---|---|---|---|---|")
     try:
         for level in args.levels:
@@ -121,7 +127,7 @@ def main() -> None:
                 pixels.append(truth.mean())
                 ious.append((truth & guess).sum() / max(1, (truth | guess).sum()))
                 plain.append(lifted_target_points(steps[0.0], frame))
-                reserved.append(lifted_target_points(steps[0.25], frame))
+                reserved.append(lifted_target_points(steps[TARGET_POINTS], frame))
                 for path, (policy, preprocessor) in policies.items():
                     for name, z in encoder_features(policy, preprocessor, frame).items():
                         features[path].setdefault(name, {}).setdefault(level, []).append(z)

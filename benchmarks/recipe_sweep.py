@@ -26,13 +26,10 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_attention_dp3 import AttentionDP3Config, DP3Config
-from lerobot_attention_dp3.configuration_attention_dp3 import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
-from lerobot_attention_dp3.sim.benchmark import (
-    WORKSPACE_MAX,
-    WORKSPACE_MIN,
-    plot_learning_curves,
-    wilson_interval,
-)
+from lerobot_attention_dp3.keys import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
+from lerobot_attention_dp3.sim.benchmark.report import plot_learning_curves
+from lerobot_attention_dp3.sim.benchmark.settings import WORKSPACE_MAX, WORKSPACE_MIN
+from lerobot_attention_dp3.sim.benchmark.stats import wilson_interval
 from lerobot_attention_dp3.sim.evaluate import evaluate
 from lerobot_attention_dp3.sim.scene import RGBDCameraConfig
 

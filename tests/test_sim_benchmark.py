@@ -5,14 +5,10 @@ import json
 
 import pytest
 
-from lerobot_attention_dp3.sim.benchmark import (
-    claims_markdown,
-    claims_per_policy,
-    main,
-    mask_condition,
-    paper_claims,
-    wilson_interval,
-)
+from lerobot_attention_dp3.sim.benchmark.cli import main
+from lerobot_attention_dp3.sim.benchmark.evaluation import mask_condition
+from lerobot_attention_dp3.sim.benchmark.report import claims_markdown
+from lerobot_attention_dp3.sim.benchmark.stats import claims_per_policy, paper_claims, wilson_interval
 from lerobot_attention_dp3.sim.delayed import DelayedArmPolicy
 from lerobot_attention_dp3.sim.evaluate import SimulatedArmPolicy, evaluate
 from lerobot_attention_dp3.sim.outcomes import OUTCOMES

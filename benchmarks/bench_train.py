@@ -32,6 +32,7 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from lerobot_attention_dp3 import AttentionDP3Config, DP3Config
 from lerobot_attention_dp3.lerobot_backports import ColumnViewDatasetReader
+from lerobot_attention_dp3.point_cloud_cache import PointCloudCacheDatasetReader
 from lerobot_attention_dp3.settings import FIELD_ENCODERS
 from lerobot_attention_dp3.sim.benchmark.settings import WORKSPACE_MAX, WORKSPACE_MIN
 from lerobot_attention_dp3.sim.record import RecordConfig, record_dataset
@@ -42,20 +43,19 @@ REPO_ID = "local/bench_train"
 
 
 # The dataset reader class of each data path: LeRobot's own, the backport's, and the one the plugin
-# installs (the point-cloud cache's, over the backport's).
-_PLUGIN_READER = lerobot_dataset.DatasetReader
+# installs when it trains (the point-cloud cache's, over the backport's).
 READERS = {
     "stock": DatasetReader,
     "backport": ColumnViewDatasetReader,
     "video": ColumnViewDatasetReader,
-    "cache": _PLUGIN_READER,
-    "cache-video": _PLUGIN_READER,
+    "cache": PointCloudCacheDatasetReader,
+    "cache-video": PointCloudCacheDatasetReader,
 }
 PATHS = tuple(READERS)
 
 
 def run(cfg_cls, repo_id: str, root: Path, preset: str, steps: int, batch_size: int, workers: int,
-        device: str, n_obs_steps: int = 2, cache_dir: Path | None = None, **settings) -> dict:
+        device: str, reader: type, n_obs_steps: int = 2, cache_dir: Path | None = None, **settings) -> dict:
     cfg = cfg_cls(
         calibration_file=str(root / "calibration.json"), **BOX, unet_preset=preset, num_points=512,
         device=device, rollout_safety=False, n_obs_steps=n_obs_steps,
@@ -64,10 +64,11 @@ def run(cfg_cls, repo_id: str, root: Path, preset: str, steps: int, batch_size: 
     )
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
     delta = resolve_delta_timestamps(cfg, LeRobotDatasetMetadata(repo_id, root=root))  # as lerobot-train
-    dataset = LeRobotDataset(repo_id, root=root, delta_timestamps=delta)
+    lerobot_dataset.DatasetReader = reader  # after the read above, which installs the plugin's reader
     t_build = time.perf_counter()
-    policy = make_policy(cfg, ds_meta=dataset.meta)
+    dataset = LeRobotDataset(repo_id, root=root, delta_timestamps=delta)
     build_s = time.perf_counter() - t_build  # with the cache: its one-time build
+    policy = make_policy(cfg, ds_meta=dataset.meta)
     preprocessor, _ = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
     optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
     loader = torch.utils.data.DataLoader(
@@ -105,7 +106,7 @@ def run(cfg_cls, repo_id: str, root: Path, preset: str, steps: int, batch_size: 
         "preprocess_share": sum(phases["preprocess"]) / total,
         "data_share": sum(phases["data"]) / total,
         "frames": len(dataset),
-        "policy_build_s": build_s,
+        "cache_build_s": build_s,
     }
 
 
@@ -144,12 +145,12 @@ def main() -> None:
         ]
         for label, cfg_cls, settings in policies:
             for path in args.paths:
-                lerobot_dataset.DatasetReader = READERS[path]
                 cached = path.startswith("cache")
                 cache_dir = Path(tmp) / f"cache-{cfg_cls.__name__}-{path}" if cached else None
                 r = run(cfg_cls, REPO_ID, roots[path.endswith("video")], args.preset, args.steps,
-                        args.batch_size, args.workers, args.device, args.n_obs_steps, cache_dir, **settings)
-                built = f", cache built once in {r['policy_build_s']:.1f} s" if cache_dir else ""
+                        args.batch_size, args.workers, args.device, READERS[path], args.n_obs_steps,
+                        cache_dir, **settings)
+                built = f", cache built once in {r['cache_build_s']:.1f} s" if cache_dir else ""
                 print(f"{label:21s} {path:11s}: {r['steps_per_s']:.2f} steps/s "
                       f"(data {r['data_ms']:.0f} ms, preprocess {r['preprocess_ms']:.0f} ms, "
                       f"update {r['update_ms']:.0f} ms; "

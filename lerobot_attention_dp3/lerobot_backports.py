@@ -8,7 +8,7 @@ LeRobot 0.6.1's ``DatasetReader._query_hf_dataset`` reads the rows of a delta qu
 ``n_obs_steps`` rows of every observation key for this plugin) as ``hf_dataset[key][indices]``. With
 ``datasets`` >= 4.4 and LeRobot's custom transform, that formats whole rows: every image column of
 every queried row is decoded, converted to a tensor and thrown away. LeRobot's main branch answers the
-query from cached ``select_columns`` views instead; :func:`apply_dataset_query_backport` does the same
+query from cached ``select_columns`` views instead; :class:`ColumnViewDatasetReader` does the same
 for the LeRobot versions known to lack that fix. The samples are identical tensors; only the images
 nobody reads are no longer decoded.
 

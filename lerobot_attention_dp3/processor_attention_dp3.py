@@ -95,6 +95,11 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
     Rollout frames are never cached: a live camera never repeats a frame, and the cache would only grow.
     A training batch that already carries the outputs and no depth image (``lerobot-train`` reading the
     point-cloud cache of :mod:`lerobot_attention_dp3.point_cloud_cache`) passes through unchanged.
+
+    Settings: the :class:`~lerobot_attention_dp3.settings.PointCloudSettings` group (the policy config's,
+    :meth:`~lerobot_attention_dp3.configuration_attention_dp3.DP3Config.observation_step_settings`), and
+    ``use_mask`` (build the fields), ``cache_frames`` (the training frame cache's size), ``fault_reuse_s``
+    (seconds) and ``fps`` (the control rate, Hz).
     """
 
     use_mask: bool = True

@@ -62,6 +62,8 @@ def _read_only_fields(name: str, *groups: type) -> type:
 
 @dataclass
 class _AttentionProvenance:
+    """The dataset metadata only ``attention_dp3`` keeps (documented in :class:`AttentionDP3Config`)."""
+
     mask_provenance: dict | None = None
 
 

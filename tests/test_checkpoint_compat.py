@@ -1,7 +1,9 @@
 """Checkpoints saved by earlier versions of the plugin still load and predict what they predicted."""
 
+import json
 from pathlib import Path
 
+import draccus
 import pytest
 import torch
 from lerobot.configs import PreTrainedConfig
@@ -74,3 +76,17 @@ def test_checkpoint_saved_before_the_config_layout_replays_its_actions(policy_ty
     assert torch.allclose(torch.stack(actions), reference["actions"], atol=1e-4)
     chunk = policy.predict_action_chunk(batch, noise=reference["noise"])
     assert torch.allclose(chunk, reference["chunk"], atol=1e-5)
+
+
+def test_an_old_dp3_training_config_resumes(tmp_path):
+    """``lerobot-train --resume`` decodes the policy inside ``train_config.json`` through the policy-type
+    registry, not ``from_pretrained``: the old dp3 config's inert attention settings must pass there too,
+    and a dp3 config saves none of them again."""
+    folder = Path(__file__).parent / "data" / "checkpoint_72fac8e_dp3"
+    saved = json.loads((folder / "config.json").read_text())
+    assert saved["fields"] == [] and "mask_source" in saved
+    cfg = draccus.decode(PreTrainedConfig, saved)
+    assert cfg.type == "dp3" and cfg.num_points == 64 and cfg.fields == []  # read, and read by nothing
+    cfg._save_pretrained(tmp_path)
+    resaved = json.loads((tmp_path / "config.json").read_text())
+    assert not {"fields", "mask_source", "field_encoder"} & set(resaved)

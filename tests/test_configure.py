@@ -7,10 +7,11 @@ import logging
 import numpy as np
 import pytest
 
-from lerobot_attention_dp3 import AttentionDP3Policy
+from lerobot_attention_dp3 import AttentionDP3Policy, DP3Config, DP3Policy
 from lerobot_attention_dp3.modeling_attention_dp3 import CheckpointMismatchError
 from lerobot_attention_dp3.processor_attention_dp3 import (
     make_attention_dp3_pre_post_processors,
+    make_dp3_pre_post_processors,
 )
 from lerobot_attention_dp3.robot.checkpoint import (
     OBSERVATION_STEP,
@@ -49,6 +50,19 @@ def test_new_calibration_rewrites_config_and_preprocessor(tmp_path):
     wrong.save(tmp_path / "wrist.json")
     with pytest.raises(ValueError, match="camera"):
         configure_checkpoint(tmp_path / "ckpt", tmp_path / "out2", calibration_file=tmp_path / "wrist.json")
+
+
+def test_new_calibration_for_a_dp3_checkpoint(tmp_path):
+    """dp3 has no mask or RGB key of its own: its depth input follows the new camera mode."""
+    cfg = config(DP3Config)
+    del cfg.input_features["observation.images.front"], cfg.input_features["observation.images.front_mask"]
+    DP3Policy(cfg).save_pretrained(tmp_path / "ckpt")
+    make_dp3_pre_post_processors(cfg)[0].save_pretrained(tmp_path / "ckpt")
+    make_calibration(320, 240).save(tmp_path / "new.json")
+    out = configure_checkpoint(tmp_path / "ckpt", tmp_path / "out", calibration_file=tmp_path / "new.json")
+    loaded = DP3Policy.from_pretrained(out).config
+    assert loaded.calibration["depth"]["width"] == 256
+    assert tuple(loaded.input_features["observation.images.front_depth"].shape) == (1, 192, 256)
 
 
 def test_mask_source_switch_builds_the_segmenter(tmp_path):

@@ -25,7 +25,7 @@ from lerobot.utils.constants import ACTION
 from safetensors.torch import load_file
 
 from ..configuration_attention_dp3 import AttentionDP3Config
-from ..keys import OBSERVATION_STEP, SEGMENTATION_STEP
+from ..keys import OBSERVATION_STEP, SEGMENTATION_STEP, camera_keys
 from ..perception.calibration import CameraCalibration
 from ..perception.segmentation import HSV_COLORS, SEGMENTERS
 from ..processor_attention_dp3 import (
@@ -225,11 +225,8 @@ def configure_checkpoint(
         changes["calibration"] = calib.to_dict()
         # The policy's recorded input shapes follow the camera (validate_features checks them).
         features = dict(config.input_features)
-        for key, stream in (
-            (config.rgb_key, calib.color),
-            (config.mask_key, calib.color),
-            (config.depth_key, calib.depth),
-        ):
+        keys = camera_keys(config.camera)  # every stream a dataset of this camera may have, dp3's too
+        for key, stream in ((keys.rgb, calib.color), (keys.mask, calib.color), (keys.depth, calib.depth)):
             if key in features:
                 old = features[key]
                 shape = (old.shape[0], stream.height, stream.width)

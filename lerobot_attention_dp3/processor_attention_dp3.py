@@ -43,6 +43,7 @@ from .settings import DEPTH_UNITS_M, MaskSettings, PointCloudSettings
 
 logger = logging.getLogger(__name__)
 
+
 def observation_is_consumed(tick: int, n_obs_steps: int, n_action_steps: int) -> bool:
     """Whether the observation of control tick ``tick`` (0 at the episode start) reaches the policy.
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from lerobot_attention_dp3.perception.geometry import grow_box, mask_box
 from lerobot_attention_dp3.perception.segmentation import (
     GroundedSam2Segmenter,
     GroundTruthSegmenter,
@@ -16,9 +17,7 @@ from lerobot_attention_dp3.perception.segmentation import (
     SegmentationError,
     SegmenterConfigError,
     as_bool_masks,
-    grow_box,
     make_segmenter,
-    mask_box,
     masks_to_dataset_images,
 )
 from tests.tiny_segmenters import save_tiny_grounded_sam2

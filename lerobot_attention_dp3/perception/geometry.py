@@ -215,6 +215,26 @@ def project_points(
     return uv, visible
 
 
+def mask_box(mask: np.ndarray) -> np.ndarray | None:
+    """The tight xyxy pixel box ``(4,)`` float32 of an ``(H, W)`` bool or {0, 1} mask (``x1, y1``
+    exclusive), or None when the mask is empty."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return None
+    return np.array([cols[0], rows[0], cols[-1] + 1, rows[-1] + 1], dtype=np.float32)
+
+
+def grow_box(box: np.ndarray, margin: float, width: int, height: int) -> np.ndarray:
+    """An xyxy pixel box grown by ``margin`` of its width and height on each side, clipped to a
+    ``width`` x ``height`` image: ``(4,)`` float32."""
+    x0, y0, x1, y1 = (float(v) for v in box)
+    dx, dy = margin * (x1 - x0), margin * (y1 - y0)
+    return np.array(
+        [max(0.0, x0 - dx), max(0.0, y0 - dy), min(float(width), x1 + dx), min(float(height), y1 + dy)],
+        dtype=np.float32,
+    )
+
+
 def mask_distance_field(mask: np.ndarray) -> np.ndarray:
     """Normalised Euclidean distance transform inside a binary mask (the paper's D(u, v)).
 
@@ -233,11 +253,10 @@ def mask_distance_field(mask: np.ndarray) -> np.ndarray:
         zeros for an empty mask.
     """
     field = np.zeros(mask.shape, dtype=np.float32)
-    rows = np.flatnonzero(mask.any(axis=1))
-    if rows.size == 0:
+    box = mask_box(mask)
+    if box is None:
         return field
-    cols = np.flatnonzero(mask.any(axis=0))
-    r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    c0, r0, c1, r1 = box.astype(int)
     box = np.pad(mask[r0:r1, c0:c1].astype(np.uint8), 1)
     distance = cv2.distanceTransform(box, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
     # The exact transform's values are square roots of integers, but OpenCV (4.13 on x86) returns some

@@ -41,6 +41,8 @@ import cv2
 import numpy as np
 import torch
 
+from .geometry import grow_box, mask_box
+
 logger = logging.getLogger(__name__)
 
 DEFAULT_DETECTOR = "IDEA-Research/grounding-dino-tiny"
@@ -700,26 +702,6 @@ class GroundedSam2Segmenter(Segmenter):
         for i, mask in enumerate(full):
             masks[i] = mask[0, 0].cpu().numpy()
         return masks
-
-
-def mask_box(mask: np.ndarray) -> np.ndarray | None:
-    """The tight xyxy pixel box ``(4,)`` float32 of an ``(H, W)`` bool mask (``x1, y1`` exclusive), or
-    None when the mask is empty."""
-    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    if rows.size == 0:
-        return None
-    return np.array([cols[0], rows[0], cols[-1] + 1, rows[-1] + 1], dtype=np.float32)
-
-
-def grow_box(box: np.ndarray, margin: float, width: int, height: int) -> np.ndarray:
-    """An xyxy pixel box grown by ``margin`` of its width and height on each side, clipped to a
-    ``width`` x ``height`` image: ``(4,)`` float32."""
-    x0, y0, x1, y1 = (float(v) for v in box)
-    dx, dy = margin * (x1 - x0), margin * (y1 - y0)
-    return np.array(
-        [max(0.0, x0 - dx), max(0.0, y0 - dy), min(float(width), x1 + dx), min(float(height), y1 + dy)],
-        dtype=np.float32,
-    )
 
 
 # ----------------------------------------------------------------------------------------------------

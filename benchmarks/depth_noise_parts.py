@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
+from lerobot_attention_dp3.robot.checkpoint import load_checkpoint_config, write_checkpoint
 from lerobot_attention_dp3.sim.evaluate import SimulatedArmPolicy, evaluate
 from lerobot_attention_dp3.sim.perception import PerceptionConfig, RealSenseDepthNoise
 
@@ -34,21 +35,10 @@ PARTS = {
 
 
 def with_outlier_filter(checkpoint: Path, min_points: int, folder: Path) -> Path:
-    """A copy of ``checkpoint`` in ``folder`` whose config and saved observation step have
-    ``outlier_min_points = min_points``."""
-    copy = folder / "checkpoint"
-    shutil.copytree(checkpoint, copy)
-    config = json.loads((copy / "config.json").read_text())
-    config["outlier_min_points"] = min_points
-    (copy / "config.json").write_text(json.dumps(config, indent=4))
-    pre = json.loads((copy / "policy_preprocessor.json").read_text())
-    steps = [s for s in pre["steps"] if s.get("registry_name") == "attention_dp3_observation_processor"]
-    if not steps:
-        raise SystemExit(f"error: {checkpoint} has no attention_dp3 observation step to filter.")
-    for step in steps:
-        step["config"]["outlier_min_points"] = min_points
-    (copy / "policy_preprocessor.json").write_text(json.dumps(pre, indent=4))
-    return copy
+    """A copy of ``checkpoint`` in ``folder`` whose config, and the observation step derived from it,
+    have ``outlier_min_points = min_points``."""
+    config = replace(load_checkpoint_config(checkpoint), outlier_min_points=min_points)
+    return write_checkpoint(checkpoint, config, output=folder / "checkpoint")
 
 
 def main() -> None:

@@ -215,6 +215,41 @@ class GatedFieldPooling(nn.Module):
         return chosen * fields.transpose(1, 2).take_along_dim(winner, dim=2)
 
 
+class TargetAnchor(nn.Module):
+    """Where the target is, as numbers: the targetness-weighted centroid and spread of the points'
+    normalised xyz, encoded to ``(B, out_dim)`` (our ``anchored`` field encoder adds it to gated pooling).
+
+    ``xyz (B, N, 3)`` normalised to [-1, 1] by the workspace box and ``targetness (B, N)`` in [0, 1] ->
+    ``z_anchor (B, out_dim)``. Max-pooled point features say where the target is only as precisely as
+    the pooled extremes of a few dozen sampled points allow; the centroid averages them, so the grasp
+    point it gives moves less from frame to frame and with the distractors around the target. With less
+    than one point's worth of targetness (a missed mask, or the target out of view) the inputs are
+    ``present = 0`` and zeros, a state of its own that training with mask dropout teaches.
+    """
+
+    def __init__(self, out_dim: int):
+        super().__init__()
+        self.mlp = nn.Sequential(
+            nn.Linear(7, out_dim), nn.ReLU(), nn.Linear(out_dim, out_dim), nn.LayerNorm(out_dim)
+        )
+
+    def forward(self, xyz: Tensor, targetness: Tensor) -> Tensor:
+        return self.mlp(self.statistics(xyz, targetness))
+
+    @staticmethod
+    def statistics(xyz: Tensor, targetness: Tensor) -> Tensor:
+        """``[present, centroid (3), spread (3)]`` ``(B, 7)``: ``present`` is 1 where the targetness sums
+        to at least 1, the centroid and per-axis standard deviation are targetness-weighted (normalised
+        units), and all seven are 0 where ``present`` is 0."""
+        weight = targetness.unsqueeze(-1)  # (B, N, 1)
+        total = weight.sum(dim=1)  # (B, 1)
+        present = (total >= 1.0).to(xyz.dtype)
+        total = total.clamp_min(1.0)
+        centroid = (weight * xyz).sum(dim=1) / total
+        spread = ((weight * (xyz - centroid.unsqueeze(1)) ** 2).sum(dim=1) / total).clamp_min(1e-12).sqrt()
+        return torch.cat([present, centroid, spread], dim=-1) * present
+
+
 def rtc_guidance_strength(alpha_bar: float, max_guidance_weight: float) -> float:
     """The share of the way, in [0, 1], that one DDIM step moves its x0 prediction toward the actions
     already committed to the arm (real-time chunking, Black et al. 2025, in x0 form).
@@ -423,7 +458,8 @@ class DP3Model(nn.Module):
 class AttentionDP3Model(DP3Model):
     """DP3's model with the attention branch: the U-Net is conditioned on ``[z_pc, z_state, z_attn]`` per
     frame, ``z_attn`` encoded from ``observation.attention_fields`` ``(B, T, N, 3)`` (paper 3.3-3.4):
-    gated pooling of the point encoder's features (``gated``), one encoder per field or one shared
+    gated pooling of the point encoder's features (``gated``; ``anchored`` adds the target's centroid,
+    :class:`TargetAnchor`, ``[z_pc, z_state, z_attn, z_anchor]``), one encoder per field or one shared
     (``scalar``, ``geometric``), or the fields read by the point encoder itself (``early`` fusion)."""
 
     def _point_field_channels(self, config: AttentionDP3Config) -> int:
@@ -431,10 +467,14 @@ class AttentionDP3Model(DP3Model):
 
     def _build_attention(self, config: AttentionDP3Config) -> int:
         self.field_channels = [FIELD_CHANNELS[f] for f in config.fields]
-        if config.field_encoder == "gated":
+        self.target_anchor = None
+        if config.field_encoder in ("gated", "anchored"):
             self.field_encoder = GatedFieldPooling(
                 len(self.field_channels), config.pointnet_hidden_dims[-1], config.field_feature_dim
             )
+            if config.field_encoder == "anchored":
+                self.target_anchor = TargetAnchor(config.field_feature_dim)
+                return 2 * config.field_feature_dim
         elif config.fusion != "early":
             self.field_encoder = TriFieldEncoder(
                 len(self.field_channels),
@@ -449,11 +489,14 @@ class AttentionDP3Model(DP3Model):
         return config.field_feature_dim
 
     def _encode_cloud(self, xyz: Tensor, batch: dict[str, Tensor]) -> tuple[Tensor, list[Tensor]]:
-        fields = batch[OBS_ATTENTION_FIELDS][:, : self.config.n_obs_steps].flatten(0, 1)
-        fields = fields[..., self.field_channels]
+        all_fields = batch[OBS_ATTENTION_FIELDS][:, : self.config.n_obs_steps].flatten(0, 1)
+        fields = all_fields[..., self.field_channels]
         if isinstance(self.field_encoder, GatedFieldPooling):
             per_point = self.point_encoder.mlp(xyz)
-            return self.point_encoder.pool(per_point), [self.field_encoder(fields, per_point)]
+            attention = [self.field_encoder(fields, per_point)]
+            if self.target_anchor is not None:
+                attention.append(self.target_anchor(xyz, all_fields[..., FIELD_CHANNELS["T"]]))
+            return self.point_encoder.pool(per_point), attention
         if self.field_encoder is None:  # early fusion
             return self.point_encoder(torch.cat([xyz, fields], dim=-1)), []
         return self.point_encoder(xyz), [self.field_encoder(fields, xyz)]

@@ -24,7 +24,7 @@ logger = logging.getLogger(__name__)
 DEPTH_UNITS_M = {"mm": 0.001, "m": 1.0}
 MASK_SOURCES = ("observation", "grounded_sam2", "hsv", "none")
 FUSIONS = ("late", "shared", "early")
-FIELD_ENCODERS = ("scalar", "geometric", "gated")
+FIELD_ENCODERS = ("scalar", "geometric", "gated", "anchored")
 # "auto": float32, or bfloat16 where it times clearly faster on a CPU with native bf16 instructions
 # (lerobot_attention_dp3.inference.cpu.candidate_dtypes).
 INFERENCE_DTYPES = ("auto", "float32", "bfloat16")
@@ -165,7 +165,8 @@ class FieldSettings:
         field_encoder: ``gated`` (default, our extension: each field gates the point encoder's per-point
             features before max-pooling; late fusion only), ``scalar`` (the paper's: each encoder sees
             only field values) or ``geometric`` (our extension: each encoder sees the normalised xyz with
-            the field value).
+            the field value), ``anchored`` (our extension: ``gated`` plus the targetness-weighted
+            centroid and spread of the points, encoded beside ``z_attn``; needs ``T`` in ``fields``).
         field_hidden_dims: widths of a ``scalar`` or ``geometric`` field encoder's per-point layers
             (default ``[128, 256]``).
         field_feature_dim: width of the fused attention feature ``z_attn`` (default 64).
@@ -193,10 +194,16 @@ class FieldSettings:
                 "'geometric'): early fusion has no field encoder. Set --policy.field_encoder=scalar for "
                 "early fusion."
             )
-        if self.field_encoder == "gated" and self.fusion != "late":
+        if self.field_encoder in ("gated", "anchored") and self.fusion != "late":
             raise ValueError(
-                f"field_encoder='gated' pools the point encoder's features once per field (late fusion); "
+                f"field_encoder={self.field_encoder!r} pools the point encoder's features once per field "
+                "(late fusion); "
                 f"fusion={self.fusion!r} needs --policy.field_encoder=scalar or geometric."
+            )
+        if self.field_encoder == "anchored" and "T" not in self.fields:
+            raise ValueError(
+                f"field_encoder='anchored' takes the target's centroid from targetness, which fields="
+                f"{self.fields} leaves out: add T to --policy.fields or choose --policy.field_encoder=gated."
             )
 
 

@@ -11,6 +11,7 @@ from lerobot_attention_dp3.modeling_attention_dp3 import (
     CheckpointMismatchError,
     GatedFieldPooling,
     PointNetEncoder,
+    TargetAnchor,
 )
 from lerobot_attention_dp3.tools.synthetic import make_calibration
 
@@ -110,6 +111,8 @@ def test_default_sizes_match_dp3_and_the_paper():
         (dict(fields=["I"], field_encoder="geometric"), 3, 2 * 192),
         (dict(field_encoder="gated"), 3, 2 * 192),
         (dict(fields=["T"], field_encoder="gated"), 3, 2 * 192),
+        (dict(field_encoder="anchored"), 3, 2 * 256),
+        (dict(fields=["T"], field_encoder="anchored"), 3, 2 * 256),
     ],
 )
 def test_fusion_variants_train_and_sample(kwargs, point_in, cond):
@@ -205,9 +208,51 @@ def test_gated_branch_sees_where_the_target_is_and_reuses_the_point_encoder():
 
 
 @pytest.mark.parametrize("fusion", ["shared", "early"])
-def test_gated_field_encoder_needs_late_fusion(fusion):
+@pytest.mark.parametrize("encoder", ["gated", "anchored"])
+def test_gated_field_encoders_need_late_fusion(fusion, encoder):
     with pytest.raises(ValueError, match="field_encoder"):
-        config(field_encoder="gated", fusion=fusion)
+        config(field_encoder=encoder, fusion=fusion)
+
+
+def test_anchored_field_encoder_needs_targetness():
+    with pytest.raises(ValueError, match=r"add T to --policy\.fields"):
+        config(field_encoder="anchored", fields=["I", "B"])
+
+
+def test_target_anchor_statistics_are_the_weighted_centroid_and_spread():
+    xyz = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 0.0, -1.0], [0.5, 0.5, 0.5], [-1.0, -1.0, -1.0]]])
+    xyz = xyz.repeat(3, 1, 1)
+    targetness = torch.tensor([
+        [1.0, 1.0, 0.0, 0.0],  # two target points: centroid (0.5, 0, -0.5), spread (0.5, 0, 0.5)
+        [0.0, 0.0, 0.0, 0.0],  # a missed mask
+        [0.0, 0.0, 0.6, 0.0],  # less than one point's worth of targetness: absent too
+    ])
+    stats = TargetAnchor.statistics(xyz, targetness)
+    assert stats.shape == (3, 7)
+    expected = torch.tensor([1.0, 0.5, 0.0, -0.5, 0.5, 0.0, 0.5])
+    torch.testing.assert_close(stats[0], expected, atol=1e-5, rtol=0)
+    assert torch.equal(stats[1], torch.zeros(7)) and torch.equal(stats[2], torch.zeros(7))
+    # Saliency-like weights within the target move the centroid toward the heavier point.
+    weighted = TargetAnchor.statistics(xyz[:1], torch.tensor([[3.0, 1.0, 0.0, 0.0]]))
+    torch.testing.assert_close(weighted[0, 1:4], torch.tensor([0.25, 0.0, -0.25]))
+
+
+def test_anchored_branch_adds_the_centroid_to_the_gated_conditioning():
+    """The anchored encoder is the gated one plus ``z_anchor``: the same gated parameters, a conditioning
+    ``field_feature_dim`` wider per frame, and a ``z_anchor`` that follows the target's points."""
+    torch.manual_seed(0)
+    anchored = AttentionDP3Policy(config(field_encoder="anchored", n_obs_steps=1)).model
+    gated = AttentionDP3Policy(config(field_encoder="gated", n_obs_steps=1)).model
+    assert gated.target_anchor is None and isinstance(anchored.target_anchor, TargetAnchor)
+    assert params(anchored.field_encoder) == params(gated.field_encoder)
+    assert params(anchored.target_anchor) == 7 * 64 + 64 + 64 * 64 + 64 + 2 * 64
+    b = batch(t=1)
+    z = anchored._prepare_global_conditioning(b)
+    assert z.shape == (2, 256)
+    moved = dict(b)
+    moved[OBS_POINT_CLOUD] = b[OBS_POINT_CLOUD] + torch.tensor([0.05, 0.0, 0.0])  # the scene shifts 5 cm
+    anchor = slice(192, 256)
+    assert not torch.allclose(z[:, anchor], anchored._prepare_global_conditioning(moved)[:, anchor])
 
 
 def test_fields_change_the_conditioning_but_dp3_ignores_them():

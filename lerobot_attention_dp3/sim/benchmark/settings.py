@@ -14,6 +14,7 @@ VARIANTS: dict[str, list[str]] = {
     "attn_paper": PAPER,
     "attn_geometric": ["--policy.type=attention_dp3", "--policy.field_encoder=geometric", NO_AUGMENTATION],
     "attn_gated": ["--policy.type=attention_dp3", "--policy.field_encoder=gated", NO_AUGMENTATION],
+    "attn_anchored": ["--policy.type=attention_dp3", "--policy.field_encoder=anchored"],
     "attn_target_points": [*PAPER, f"--policy.target_points={TARGET_POINTS}"],
     "attn_shared": [*PAPER, "--policy.fusion=shared"],
     "attn_early": [*PAPER, "--policy.fusion=early"],

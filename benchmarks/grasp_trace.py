@@ -1,14 +1,15 @@
 """Where a policy closes its jaw: per-episode grasp offsets and commanded-vs-reached positions.
 
 For a LeRobot checkpoint of a simulated joint-space policy, runs evaluation episodes at 0 distractors
-and prints, per episode, its outcome class, the control step at which the commanded gripper first goes
-from open (> 50) to closed, and where the grasp point (``env.ik_point_pos``) then was relative to the
+(or ``--level``), executing 4 actions per chunk as the benchmark does (``--n-action-steps``), and prints,
+per episode, its outcome class, the control step at which the commanded gripper first goes from open
+(> 50) to closed, and where the grasp point (``env.ik_point_pos``) then was relative to the
 cube's centre (mm, base frame: x forward, y left, z up). With ``--trace-seeds`` it also prints, step by
 step, the grasp point's offset and the offset of the position the commanded joint targets would reach
 (forward kinematics of the command on a copy of the simulation state), which tells a policy that
 commands the wrong place from an arm that is stopped by contact. The scripted expert, run on the same
-seeds with ``--expert``, closes 9-16 mm above the cube's centre (median 14) with under 3 mm of
-horizontal error.
+seeds with ``--expert``, grasps 8 mm beside the cube's centre toward the fixed jaw (the environment's
+``jaw_clearance_m``) and closes 14-19 mm above it (median 15).
 
     MUJOCO_GL=egl python benchmarks/grasp_trace.py --policy-path CKPT/pretrained_model --episodes 20 \\
         [--trace-seeds 2000000004] [--expert]
@@ -82,12 +83,15 @@ class GraspTracer:
 
 
 def run(args: argparse.Namespace) -> None:
-    inner = ExpertPolicy() if args.expert else as_eval_policy(load_lerobot_policy(args.policy_path))
+    inner = ExpertPolicy() if args.expert else as_eval_policy(
+        load_lerobot_policy(args.policy_path, n_action_steps=args.n_action_steps)
+    )
     seeds = evaluation_seeds(args.episodes)
     tracer = GraspTracer(inner, seeds, set(args.trace_seeds))
     # sim.evaluate runs the episodes: the same environment, seeds and per-episode sampling noise as every
     # evaluation of this project, so the outcomes here are the benchmark's.
-    level = evaluate(tracer, levels=[0], seeds=seeds, progress=False, action_space="joint").levels[0]
+    result = evaluate(tracer, levels=[args.level], seeds=seeds, progress=False, action_space="joint")
+    level = result.levels[0]
     closes = []
     for seed, outcome, trace in zip(level.seeds, level.episode_outcome, level.episode_trace, strict=True):
         close = tracer.closes.get(seed)
@@ -115,6 +119,9 @@ def main() -> None:
     parser.add_argument("--policy-path", help="a joint-space checkpoint's pretrained_model folder")
     parser.add_argument("--expert", action="store_true", help="trace the scripted expert instead")
     parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--level", type=int, default=0, help="distractors in the scene")
+    parser.add_argument("--n-action-steps", type=int, default=4,
+                        help="actions executed per chunk (the benchmark's evaluation executes 4)")
     parser.add_argument("--trace-seeds", type=int, nargs="*", default=[],
                         help="print these episodes step by step")
     args = parser.parse_args()

@@ -158,6 +158,13 @@ def test_miniature_benchmark_writes_json_table_and_plot(tmp_path):
     refusal = "recorded under clean perception but --record-perception is realistic"
     with pytest.raises(SystemExit, match=refusal):
         main([*mini, "--record-perception", "realistic"])
+    # Demonstrations recorded before the expert grasped beside the cube's centre are refused too.
+    record_file = out / "dataset" / "meta" / "recording.json"
+    record = json.loads(record_file.read_text())
+    assert record["settings"].pop("jaw_clearance_m") == 0.008
+    record_file.write_text(json.dumps(record))
+    with pytest.raises(SystemExit, match="jaw_clearance_m 0.0 where the benchmark records 0.008"):
+        main(mini)
     # A dataset recorded before meta/recording.json existed is checked on what meta/info.json holds.
     (out / "dataset" / "meta" / "recording.json").unlink()
     with pytest.raises(SystemExit, match="joint actions but --action-space is ee_delta"):

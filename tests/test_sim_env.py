@@ -431,3 +431,48 @@ def test_evaluation_classifies_every_episode():
         stay, levels=[0], episodes_per_level=1, camera=SMALL, max_episode_steps=5, progress=False
     )
     assert stuck.levels[0].episode_outcome == ["never_reached"]
+
+
+def _expert_episode(env: SO101ClutterPickEnv, seed: int) -> tuple[bool, int, float]:
+    """Run the scripted expert for one episode: whether it succeeded, on how many steps with the jaw
+    open the fixed jaw's pad touched the cube above 15 mm over its centre (its top edge), and the
+    horizontal distance (m) between the cube's centre and the point the expert aims at, at the start."""
+    import mujoco
+
+    env.reset(seed=seed)
+    _, aim = env.expert_inputs()
+    offset = float(np.linalg.norm(aim[:2] - env.target_position[:2]))
+    assert aim[2] == pytest.approx(env.target_position[2])
+    model, data = env._model, env._data
+    pad, cube = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "fixed_jaw_pad"), env._target_geom_id
+    expert, on_edge = env.expert(), 0
+    for _ in range(60):
+        action = env.expert_action(expert.act(*env.expert_inputs()))
+        env.step(action)
+        on_edge += action[5] > 50 and any(
+            {c.geom1, c.geom2} == {pad, cube} and c.pos[2] - env.target_position[2] > 0.015
+            for c in data.contact[: data.ncon]
+        )
+        if env.is_success():
+            return True, on_edge, offset
+    return False, on_edge, offset
+
+
+def test_expert_grasps_beside_the_centre_so_the_open_jaw_clears_the_cube():
+    """Aimed at the cube's centre, the open jaw's fixed pad lands on the cube's top edge (this seed: the
+    expert pushed through with an IK target the state does not show); 8 mm toward the fixed jaw it
+    clears it. Both pick the cube."""
+    seed = 2000000040  # the evaluation's episode 40: its pad hit the edge in BENCHMARKS.md's trace
+    centred = SO101ClutterPickEnv(camera=SMALL, jaw_clearance_m=0.0, action_space="joint")
+    beside = SO101ClutterPickEnv(camera=SMALL, action_space="joint")
+    try:
+        assert beside.jaw_clearance_m == 0.008
+        success, on_edge, offset = _expert_episode(centred, seed)
+        assert success and on_edge >= 2 and offset == 0.0
+        success, on_edge, offset = _expert_episode(beside, seed)
+        assert success and on_edge == 0 and offset == pytest.approx(0.008)
+    finally:
+        centred.close()
+        beside.close()
+    with pytest.raises(ValueError, match="jaw_clearance_m"):
+        SO101ClutterPickEnv(camera=SMALL, jaw_clearance_m=0.03)

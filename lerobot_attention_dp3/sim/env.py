@@ -115,6 +115,10 @@ def dataset_features(
     return features
 
 
+# Where the scripted expert grasps beside the cube's centre (SO101ClutterPickEnv.expert_inputs).
+JAW_CLEARANCE_M = 0.008
+
+
 class SO101ClutterPickEnv(SO101GymEnv):
     """Pick the magenta cube among distractors; see the module docstring for observation, action, frames.
 
@@ -147,6 +151,8 @@ class SO101ClutterPickEnv(SO101GymEnv):
         action_scale: metres per unit of position action (``ee_delta``, and the expert).
         action_space: ``"joint"`` (absolute joint targets, the real arm's) or ``"ee_delta"`` (see the
             module docstring).
+        jaw_clearance_m: how far beside the cube's centre the scripted expert aims the grasp point, toward
+            the fixed jaw, so that the open jaw's fixed pad clears the cube (:meth:`expert_inputs`).
     """
 
     def __init__(
@@ -163,8 +169,14 @@ class SO101ClutterPickEnv(SO101GymEnv):
         corridor_clearance_m: float = 0.04,
         action_scale: float = DEFAULT_ACTION_SCALE,
         action_space: str = DEFAULT_ACTION_SPACE,
+        jaw_clearance_m: float = JAW_CLEARANCE_M,
     ):
         self.action_space_name = check_action_space(action_space)
+        if not 0.0 <= jaw_clearance_m < 0.02:
+            raise ValueError(
+                f"jaw_clearance_m is {jaw_clearance_m}: use 0 to 0.02 m (the cube's half width)."
+            )
+        self.jaw_clearance_m = jaw_clearance_m
         if distractor_set not in DISTRACTOR_SETS:
             raise ValueError(f"distractor_set is {distractor_set!r}: use one of {sorted(DISTRACTOR_SETS)}.")
         if not 0.0 <= mask_dropout_p <= 1.0:
@@ -418,8 +430,19 @@ class SO101ClutterPickEnv(SO101GymEnv):
 
     def expert_inputs(self) -> tuple[np.ndarray, np.ndarray]:
         """Privileged state for :class:`~lerobot_attention_dp3.sim.expert.PickCubeExpert`: the grasp point
-        and the cube centre, (3,) each, base frame, metres."""
-        return self.ik_point_pos, self.target_position
+        and where it should grasp, (3,) each, base frame, metres: the cube's centre moved
+        ``jaw_clearance_m`` horizontally toward the fixed jaw (the gripper site's -z axis).
+
+        The fixed jaw's pad sits at the cube's face when the grasp point is at the cube's centre, so aimed
+        there the open jaw lands on the cube's top edge in 12 of 30 evaluation episodes; the expert's
+        accumulated IK target then pushes through, which a policy cannot see in the state, and the
+        policies learned to stop on the edge and close on nothing. 8 mm beside the centre none of the 30
+        touches it and all 30 succeed (BENCHMARKS.md, "The grasp: the fixed jaw")."""
+        rotation = self._data.site_xmat[self._ee_site_id].reshape(3, 3)
+        toward_fixed_jaw = -rotation[:2, 2] / np.linalg.norm(rotation[:2, 2])
+        aim = self.target_position
+        aim[:2] += self.jaw_clearance_m * toward_fixed_jaw
+        return self.ik_point_pos, aim
 
     # ------------------------------------------------------------------ state
     @property

@@ -93,7 +93,8 @@ class PickCubeExpert:
 
         Args:
             grasp_pos: (3,) the point the action moves (``env.ik_point_pos``), base frame, metres.
-            cube_pos: (3,) the target cube's centre, base frame, metres.
+            cube_pos: (3,) where to grasp: the target cube's centre, or the point beside it that
+                ``env.expert_inputs()`` gives, base frame, metres.
 
         Returns:
             (4,) float32 ``[dx, dy, dz, grasp]``: position deltas in action units (clipped to

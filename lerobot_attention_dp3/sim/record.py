@@ -41,6 +41,7 @@ from lerobot_attention_dp3.sim.env import (
     ACTION_SPACES,
     DEFAULT_ACTION_SPACE,
     FPS,
+    JAW_CLEARANCE_M,
     LIFT_SUCCESS_M,
     ROBOT_TYPE,
     STATE_NAMES,
@@ -96,6 +97,9 @@ class RecordConfig:
             and annotated by a segmenter holds. The expert acts on the simulator's state either way, so
             the same seed gives the same demonstrations under every condition; only the observations
             differ. ``calibration.json`` is the condition's camera (its depth-to-colour offset).
+        jaw_clearance_m: how far beside the cube's centre the expert grasps, toward the fixed jaw
+            (:meth:`~lerobot_attention_dp3.sim.env.SO101ClutterPickEnv.expert_inputs`); datasets
+            recorded before the setting grasped at the centre (0).
     """
 
     root: Path
@@ -113,6 +117,7 @@ class RecordConfig:
     video: bool = False
     steps_after_success: int = 0
     perception: str = "clean"
+    jaw_clearance_m: float = JAW_CLEARANCE_M
 
     def __post_init__(self) -> None:
         check_action_space(self.action_space)
@@ -236,6 +241,7 @@ def record_dataset(config: RecordConfig, progress: bool = True, command: str | N
         max_episode_steps=config.max_episode_steps,
         action_space=config.action_space,
         perception=perception_condition(config.perception),
+        jaw_clearance_m=config.jaw_clearance_m,
     )
     dataset = LeRobotDataset.create(
         repo_id=config.repo_id,

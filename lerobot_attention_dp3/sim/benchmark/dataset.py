@@ -47,7 +47,8 @@ def _recorded_settings(dataset: Path, camera: str) -> dict:
     except ValueError as err:
         raise SystemExit(f"error: {err}") from None
     if settings is not None:
-        return {"perception": "clean", **settings}  # recorded before the field: exact observations
+        # recorded before the fields: exact observations, the expert grasping at the cube's centre
+        return {"perception": "clean", "jaw_clearance_m": 0.0, **settings}
     info = json.loads((dataset / "meta" / "info.json").read_text())
     features = info["features"]
     names = list(features["action"]["names"])

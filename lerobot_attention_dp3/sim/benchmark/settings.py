@@ -28,9 +28,7 @@ WORKSPACE_MAX = [0.45, 0.3, 0.35]
 # Colour thresholds of the magenta cube under the simulator's lighting (IoU 0.99 against ground truth).
 HSV_TARGET = {"hue": (285.0, 320.0), "saturation": (0.3, 1.0), "value": (0.2, 1.0)}
 
-# The main job's settings, as the README's figures for it were measured: about 15 minutes on a 2-core
-# CPU, after which the policy picks the cube. At this budget the paper's field encoders pick it in 1 of
-# 10 episodes and the geometric ones in 4 (BENCHMARKS.md, "The main job's budget"). Everything else is
-# the benchmark's default recipe, but for the 8 actions executed per chunk that those figures had.
-QUICK = {"variants": ["attn_geometric"], "episodes": 30, "steps": 2000, "save_freq": 2000, "batch_size": 16,
-         "levels": [0, 3], "eval_episodes": 10, "curve_episodes": 0, "n_action_steps": 8}
+# The main job's settings: about 15 minutes on a 2-core CPU, after which the default policy picks the
+# cube (BENCHMARKS.md, "The main job's budget"). Everything else is the benchmark's default recipe.
+QUICK = {"variants": ["attention_dp3"], "episodes": 30, "steps": 2000, "save_freq": 2000, "batch_size": 16,
+         "levels": [0, 3], "eval_episodes": 10, "curve_episodes": 0}

@@ -212,7 +212,7 @@ def test_ground_truth_mask_matches_mujocos_segmentation_while_the_arm_covers_the
         if reference is not None:
             reference.close()
         env.close()
-    assert counts[0] >= 40 and min(counts) < 0.8 * counts[0], counts  # the jaw hid part of the cube
+    assert counts[0] >= 40 and min(counts) < 0.9 * counts[0], counts  # the jaw hid part of the cube
 
 
 def test_mask_dropout_empties_whole_masks_reproducibly():

@@ -163,7 +163,7 @@ def test_miniature_benchmark_writes_json_table_and_plot(tmp_path):
     record = json.loads(record_file.read_text())
     assert record["settings"].pop("jaw_clearance_m") == 0.008
     record_file.write_text(json.dumps(record))
-    with pytest.raises(SystemExit, match="jaw_clearance_m 0.0 where the benchmark records 0.008"):
+    with pytest.raises(SystemExit, match=r"jaw_clearance_m 0\.0 where the benchmark records 0\.008"):
         main(mini)
     # A dataset recorded before meta/recording.json existed is checked on what meta/info.json holds.
     (out / "dataset" / "meta" / "recording.json").unlink()

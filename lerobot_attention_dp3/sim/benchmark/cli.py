@@ -197,8 +197,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu")
     p.add_argument(
         "--quick", action="store_true",
-        help="the README's main job: Attention-DP3 with its defaults (attention_dp3) only, 30 demonstrations, "
-        "2000 training steps, 10 episodes at 0 and 3 distractors",
+        help="the README's main job: Attention-DP3 with its defaults (attention_dp3) only, 30 "
+        "demonstrations, 2000 training steps, 10 episodes at 0 and 3 distractors",
     )
     return p
 

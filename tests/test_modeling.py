@@ -295,7 +295,9 @@ def test_select_action_uses_the_executed_part_of_the_chunk():
         trajectory = policy.model.conditional_sample(
             1, policy.model._prepare_global_conditioning(stacked), noise
         )
-    assert torch.allclose(first, trajectory[:, 1])  # index n_obs_steps - 1
+    # index n_obs_steps - 1; select_action samples through the inference copy of the U-Net (matrix
+    # products, pre-packed weights where its timing prefers them), so equal to float32 rounding only
+    torch.testing.assert_close(first, trajectory[:, 1], rtol=1e-5, atol=1e-5)
 
 
 def test_same_noise_same_actions():

@@ -49,6 +49,7 @@ from .keys import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
 from .perception.calibration import CameraCalibration
 from .perception.geometry import FIELD_CHANNELS
 from .perception.segmentation import DEFAULT_DETECTOR, DEFAULT_SAM
+from .settings import GATED_FIELD_ENCODERS
 
 logger = logging.getLogger(__name__)
 
@@ -468,7 +469,7 @@ class AttentionDP3Model(DP3Model):
     def _build_attention(self, config: AttentionDP3Config) -> int:
         self.field_channels = [FIELD_CHANNELS[f] for f in config.fields]
         self.target_anchor = None
-        if config.field_encoder in ("gated", "anchored"):
+        if config.field_encoder in GATED_FIELD_ENCODERS:
             self.field_encoder = GatedFieldPooling(
                 len(self.field_channels), config.pointnet_hidden_dims[-1], config.field_feature_dim
             )

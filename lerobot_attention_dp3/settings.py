@@ -25,6 +25,8 @@ DEPTH_UNITS_M = {"mm": 0.001, "m": 1.0}
 MASK_SOURCES = ("observation", "grounded_sam2", "hsv", "none")
 FUSIONS = ("late", "shared", "early")
 FIELD_ENCODERS = ("scalar", "geometric", "gated", "anchored")
+# The field encoders that pool the point encoder's own features (GatedFieldPooling): late fusion only.
+GATED_FIELD_ENCODERS = ("gated", "anchored")
 # "auto": float32, or bfloat16 where it times clearly faster on a CPU with native bf16 instructions
 # (lerobot_attention_dp3.inference.cpu.candidate_dtypes).
 INFERENCE_DTYPES = ("auto", "float32", "bfloat16")
@@ -194,7 +196,7 @@ class FieldSettings:
                 "'geometric'): early fusion has no field encoder. Set --policy.field_encoder=scalar for "
                 "early fusion."
             )
-        if self.field_encoder in ("gated", "anchored") and self.fusion != "late":
+        if self.field_encoder in GATED_FIELD_ENCODERS and self.fusion != "late":
             raise ValueError(
                 f"field_encoder={self.field_encoder!r} pools the point encoder's features once per field "
                 "(late fusion); "

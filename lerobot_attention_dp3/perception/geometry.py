@@ -257,8 +257,8 @@ def mask_distance_field(mask: np.ndarray) -> np.ndarray:
     if box is None:
         return field
     c0, r0, c1, r1 = box.astype(int)
-    box = np.pad(mask[r0:r1, c0:c1].astype(np.uint8), 1)
-    distance = cv2.distanceTransform(box, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    crop = np.pad(mask[r0:r1, c0:c1].astype(np.uint8), 1)
+    distance = cv2.distanceTransform(crop, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
     # The exact transform's values are square roots of integers, but OpenCV (4.13 on x86) returns some
     # of them one float32 ulp off on some calls and not on others, for the same mask: fields, and so
     # training from one dataset, did not repeat run to run. Snap to the integer squared distance and take

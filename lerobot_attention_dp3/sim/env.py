@@ -437,7 +437,8 @@ class SO101ClutterPickEnv(SO101GymEnv):
         there the open jaw lands on the cube's top edge in 12 of 30 evaluation episodes; the expert's
         accumulated IK target then pushes through, which a policy cannot see in the state, and the
         policies learned to stop on the edge and close on nothing. 8 mm beside the centre none of the 30
-        touches it and all 30 succeed (BENCHMARKS.md, "The grasp: the fixed jaw")."""
+        touches it and all 30 succeed (BENCHMARKS.md, "The grasp: the open jaw lands on the cube's
+        edge")."""
         rotation = self._data.site_xmat[self._ee_site_id].reshape(3, 3)
         toward_fixed_jaw = -rotation[:2, 2] / np.linalg.norm(rotation[:2, 2])
         aim = self.target_position

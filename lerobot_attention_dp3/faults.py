@@ -12,6 +12,13 @@ observation guard: the guard publishes it in the transition's complementary data
 :data:`SAFETY_CHANNEL_KEY` on every rollout tick, and the observation step takes it out again before the
 batch reaches the policy. A pipeline without safety steps has no channel; there the steps raise past the
 bound instead of holding (``attention-dp3-rollout`` turns that into a hold, ``lerobot-rollout`` ends).
+
+A reused mask shows the target where it was in the image, and the arm may have moved in front of it
+since. So the segmentation step says which of a tick's masks are reused (under :data:`MASK_REUSED_KEY`
+in the complementary data), and the observation step lifts a reused mask only onto the points that
+lie where the target's points were when its mask was last good: the camera is fixed and the target
+rests until it is grasped, while the gripper that now covers part of it in the image is elsewhere in
+space.
 """
 
 from __future__ import annotations
@@ -25,6 +32,8 @@ from lerobot.processor import TransitionKey
 logger = logging.getLogger(__name__)
 
 SAFETY_CHANNEL_KEY = "attention_dp3_safety_channel"
+# (B,) bool, published by the segmentation step on rollout ticks: which masks are reused ones.
+MASK_REUSED_KEY = "attention_dp3_mask_reused"
 # Ends the error a step raises past its bound when the pipeline has no safety channel to hold with.
 NO_SAFETY_STEPS = "There are no safety steps to hold the arm with (rollout_safety), so the rollout stops."
 

@@ -34,7 +34,14 @@ from torch import Tensor
 
 from .chunk_schedule import ChunkSchedule, chunk_schedule
 from .configuration_attention_dp3 import DP3Config
-from .faults import NO_SAFETY_STEPS, SAFETY_CHANNEL_KEY, StaleInput, reuse_ticks, safety_channel
+from .faults import (
+    MASK_REUSED_KEY,
+    NO_SAFETY_STEPS,
+    SAFETY_CHANNEL_KEY,
+    StaleInput,
+    reuse_ticks,
+    safety_channel,
+)
 from .keys import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD, OBSERVATION_STEP, SEGMENTATION_STEP, camera_keys
 from .perception import geometry
 from .perception.segmentation import SegmentationError, make_segmenter
@@ -42,6 +49,14 @@ from .safety_steps import make_safety_steps
 from .settings import DEPTH_UNITS_M, MaskSettings, PointCloudSettings
 
 logger = logging.getLogger(__name__)
+
+# A reused mask is lifted only onto points within this distance of the points the last good mask lifted
+# (lerobot_attention_dp3.faults): several times a D435's frame-to-frame depth noise at half a metre
+# (about 1 mm) and the candidate cloud's spacing on a small object (2-3 mm at 320x240), and small
+# against a gripper, so that of a gripper now covering the target in the image only the part touching it
+# stays lifted. At most this many of those points are remembered per batch element (evenly spaced).
+REUSED_MASK_RADIUS_M = 0.01
+REMEMBERED_TARGET_POINTS = 4096
 
 
 def observation_is_consumed(tick: int, n_obs_steps: int, n_action_steps: int) -> bool:
@@ -90,6 +105,9 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
     point raises, and so does a first rollout frame whose median depth, read in the calibration's
     ``depth.unit_m``, is implausibly near or far for this camera and workspace box (a depth unit of
     another camera model).
+    A mask that the segmentation step reused after a miss is lifted only onto the points within
+    :data:`REUSED_MASK_RADIUS_M` of those the last good mask lifted, so that what has moved in front of
+    the target since is not taken for it (:mod:`lerobot_attention_dp3.faults`).
 
     On CPU, the outputs of training batches are cached per distinct (depth, mask) frame
     (``cache_frames`` entries, LRU), so repeated epochs over a dataset pay for the geometry once.
@@ -236,9 +254,10 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
         )
 
     def _frame(
-        self, depth_m: Tensor, mask: Tensor | None, const: dict[str, Tensor]
+        self, depth_m: Tensor, mask: Tensor | None, const: dict[str, Tensor], lift: bool
     ) -> tuple[Tensor, Tensor] | None:
-        """One frame: (H, W) metres [+ (H, W) bool mask] -> cropped candidate points and their mask values."""
+        """One frame: (H, W) metres [+ (H, W) bool mask] -> the cropped candidate points (K, 3) and, with
+        ``lift``, their (K,) mask values (else an empty tensor)."""
         points_t = geometry.backproject_to_base(depth_m, const["rays_t"], const["T_base_depth"])
         keep = (depth_m.reshape(-1) > 0) & geometry.in_box_columns(
             points_t, const["box_min"], const["box_max"]
@@ -251,7 +270,7 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
             return None
         index = index[geometry.even_subset(index.numel(), self.max_fps_input_points, index.device)]
         points = points_t[:, index].T.contiguous()
-        if mask is None or self.target_points <= 0:
+        if mask is None or not lift:
             return points, torch.empty(0, dtype=torch.bool, device=points.device)
         c = self._calib.color
         uv, visible = geometry.project_points(
@@ -271,13 +290,19 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
         rest = points[geometry.farthest_point_sample(points, self.num_points - n_target)]
         return torch.cat([chosen_target, rest], dim=0)
 
-    def _fields(self, points: Tensor, mask: Tensor, const: dict[str, Tensor]) -> Tensor:
+    def _fields(
+        self, points: Tensor, mask: Tensor, const: dict[str, Tensor], target_before: Tensor | None = None
+    ) -> Tensor:
+        """(N, 3) sampled points + (H, W) bool mask -> (N, 3) fields; with ``target_before`` (a reused
+        mask, see :meth:`_keep_where_target_was`) the mask is lifted only where the target was."""
         c = self._calib.color
         uv, visible = geometry.project_points(
             geometry.transform_points(points, const["T_color_base"]), const["K_color"], const["dist_color"],
             c.width, c.height,
         )
         m = geometry.lookup(mask, uv, visible)
+        if target_before is not None:
+            m = self._keep_where_target_was(points, m, target_before)
         if not bool(m.any()):
             return geometry.tri_field(m, torch.zeros_like(m, dtype=torch.float32))
         distance = geometry.mask_distance_field(mask.cpu().numpy())
@@ -302,7 +327,8 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
                 f"The observation has no '{self.depth_key}' (keys: {sorted(observation)}). Record camera "
                 f"'{self.camera}' with use_depth=true, or set --policy.camera to the RGB-D camera's name."
             )
-        channel = self._take_safety_channel()
+        channel = self._take(SAFETY_CHANNEL_KEY)
+        reused = self._take(MASK_REUSED_KEY)
         raw_depth = torch.as_tensor(observation[self.depth_key])
         unit_m = self._depth_unit_m(raw_depth)
         depth = self._check_depth(raw_depth, unit_m)
@@ -332,6 +358,7 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
             None if masks is None else masks.reshape(-1, *masks.shape[-2:]),
             unit_m,
             training,
+            reused=reused,
         )
         observation[OBS_POINT_CLOUD] = clouds.reshape(*lead, self.num_points, 3)
         if self.use_mask:
@@ -344,11 +371,14 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
         return observation
 
     def _frames(
-        self, depth: Tensor, masks: Tensor | None, unit_m: float, training: bool, use_lru: bool = True
+        self, depth: Tensor, masks: Tensor | None, unit_m: float, training: bool, use_lru: bool = True,
+        reused: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None]:
         """(F, H, W) depth in ``unit_m`` [+ (F, H, W) bool masks] -> (F, N, 3) clouds, (F, N, 3) fields.
 
-        Training frames go through the in-memory LRU cache (``cache_frames``) unless ``use_lru`` is off."""
+        Training frames go through the in-memory LRU cache (``cache_frames``) unless ``use_lru`` is off.
+        ``reused``: (F,) bool, which rollout masks are reused ones (the segmentation step's
+        :data:`~lerobot_attention_dp3.faults.MASK_REUSED_KEY`)."""
         const = self._constants(depth.device)
         clouds, fields = [], []
         for i in range(depth.shape[0]):
@@ -358,7 +388,8 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
                 self._cache.move_to_end(key)
                 cloud, field_i = self._cache[key]
             else:
-                cloud, field_i = self._compute(depth[i], unit_m, mask_i, const, i, training)
+                reused_i = reused is not None and bool(reused[i])
+                cloud, field_i = self._compute(depth[i], unit_m, mask_i, const, i, training, reused_i)
                 if key is not None:
                     self._cache[key] = (cloud, field_i)
                     if len(self._cache) > self.cache_frames:
@@ -402,16 +433,17 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
                 )
         return True
 
-    def _take_safety_channel(self):
-        """The guard's safety channel of this tick, removed from the transition so the batch never
-        carries it (see :mod:`lerobot_attention_dp3.faults`)."""
-        channel = safety_channel(self._current_transition)
+    def _take(self, key: str):
+        """This tick's complementary-data entry ``key`` (the guard's safety channel, the segmentation
+        step's reused masks) or None, removed from the transition so the batch never carries it (see
+        :mod:`lerobot_attention_dp3.faults`)."""
         complementary = self._current_transition.get(TransitionKey.COMPLEMENTARY_DATA)
-        if complementary and SAFETY_CHANNEL_KEY in complementary:
-            self._current_transition[TransitionKey.COMPLEMENTARY_DATA] = {
-                k: v for k, v in complementary.items() if k != SAFETY_CHANNEL_KEY
-            }
-        return channel
+        if not complementary or key not in complementary:
+            return None
+        self._current_transition[TransitionKey.COMPLEMENTARY_DATA] = {
+            k: v for k, v in complementary.items() if k != key
+        }
+        return complementary[key]
 
     def _track_fault(self, channel) -> None:
         fault = self.cloud_fault
@@ -456,13 +488,38 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
         const: dict[str, Tensor],
         index: int,
         training: bool,
+        reused: bool = False,
     ) -> tuple[Tensor, Tensor | None]:
+        """One frame -> (N, 3) cloud and (N, 3) fields (None without ``mask``). At rollout a fresh mask's
+        target points are remembered per batch element ``index``, and a ``reused`` mask is lifted only
+        where they were."""
         depth_m = geometry.depth_to_metres(depth, unit_m, self.max_depth_m)
-        candidates = self._frame(depth_m, mask, const)
+        rollout = not training and mask is not None
+        candidates = self._frame(depth_m, mask, const, lift=self.target_points > 0 or rollout)
         if candidates is None:
             return self._empty(index, depth_m, training)
-        cloud = self._sample(*candidates)
-        return cloud, (self._fields(cloud, mask, const) if mask is not None else None)
+        points, on_target = candidates
+        target_before = None
+        if rollout and reused:
+            target_before = self._target_before.get(index)
+            if target_before is not None:
+                on_target = self._keep_where_target_was(points, on_target, target_before)
+        elif rollout:
+            target = points[on_target]
+            self._target_before[index] = target[
+                geometry.even_subset(target.shape[0], REMEMBERED_TARGET_POINTS, target.device)
+            ]
+        cloud = self._sample(points, on_target)
+        return cloud, (self._fields(cloud, mask, const, target_before) if mask is not None else None)
+
+    @staticmethod
+    def _keep_where_target_was(points: Tensor, lifted: Tensor, target_before: Tensor) -> Tensor:
+        """A reused mask lifted onto (N, 3) ``points`` -> (N,) bool kept only on the points within
+        :data:`REUSED_MASK_RADIUS_M` of ``target_before``, the (M, 3) points the last good mask lifted
+        (robot base frame, metres; :mod:`lerobot_attention_dp3.faults` says why)."""
+        kept = lifted.clone()
+        kept[lifted] = geometry.near_points(points[lifted], target_before, REUSED_MASK_RADIUS_M)
+        return kept
 
     def _empty(self, index: int, depth_m: Tensor, training: bool) -> tuple[Tensor, Tensor | None]:
         valid = int((depth_m > 0).sum())
@@ -488,6 +545,7 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
 
     def reset(self) -> None:
         self._last = None
+        self._target_before: dict[int, Tensor] = {}
         self._tick = 0
         self._empty_reason: str | None = None
         self.cloud_fault.recover(0)
@@ -570,6 +628,7 @@ class AttentionDP3SegmentationProcessorStep(MaskSettings, ObservationProcessorSt
     def reset(self) -> None:
         self._tick = 0
         self._mask: Tensor | None = None
+        self._reused: Tensor | None = None
         self._good: Tensor | None = None
         self.mask_fault.recover(0)
         if self._segmenter is not None:
@@ -612,10 +671,14 @@ class AttentionDP3SegmentationProcessorStep(MaskSettings, ObservationProcessorSt
             or self.mask_fault.failing  # every tick until it recovers
             or self._mask.shape[0] != frames.shape[0]
         ):
-            self._mask = self._segment_at_rollout(frames)
+            self._mask, self._reused = self._segment_at_rollout(frames)
         if not training:
             self.mask_fault.publish()
             self._tick += schedule.ticks_per_call
+            complementary = self._current_transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
+            self._current_transition[TransitionKey.COMPLEMENTARY_DATA] = {
+                **complementary, MASK_REUSED_KEY: self._reused
+            }
         observation[self.mask_key] = self._mask
         return observation
 
@@ -638,31 +701,34 @@ class AttentionDP3SegmentationProcessorStep(MaskSettings, ObservationProcessorSt
         masks = torch.from_numpy(self._segmenter.segment(frames, per_frame)).to(rgb.device)
         return masks.reshape(*rgb.shape[:-3], 1, *rgb.shape[-2:])
 
-    def _segment_at_rollout(self, frames: Tensor) -> Tensor:
+    def _segment_at_rollout(self, frames: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, 3, H, W) RGB or (B, C, H, W) masks -> the masks for this tick and (B,) bool: which of them
+        are the last good mask standing in for a failed one."""
         channel = safety_channel(self._current_transition)
         good = self._good if self._good is not None and self._good.shape[0] == frames.shape[0] else None
+        every = torch.ones(frames.shape[0], dtype=torch.bool, device=frames.device)
         try:
             masks = self._segment(frames)
         except SegmentationError as error:
             if self.mask_fault.fail(self._tick, str(error), have_good=good is not None):
-                return good
+                return good, every
             if good is None:
                 raise SegmentationError(
                     f"{error}; there is no earlier good mask to reuse, so no action is computed. Check "
                     f"{self.mask_fault.check}."
                 ) from error
             self._hold(channel, error)
-            return good
+            return good, every
         found = masks.reshape(masks.shape[0], -1).to(torch.float32).amax(dim=1) > 0.5  # bool, uint8, float
         if bool(found.all()) or not getattr(self._segmenter, "empty_is_failure", True):
             self.mask_fault.recover(self._tick)
             self._good = masks
-            return masks
+            return masks, ~every
         reason = f"no target found in {int((~found).sum())} of {found.numel()} images"
         if self.mask_fault.fail(self._tick, reason, have_good=good is not None):
-            return torch.where(found.reshape(-1, *[1] * (masks.ndim - 1)), masks, good)
+            return torch.where(found.reshape(-1, *[1] * (masks.ndim - 1)), masks, good), ~found
         self._hold(channel, None)
-        return masks
+        return masks, ~every
 
     def _hold(self, channel, error: SegmentationError | None) -> None:
         """Past the reuse bound: hold the arm through ``channel``, or raise when there is none."""

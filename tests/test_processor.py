@@ -5,8 +5,9 @@ import pytest
 import torch
 from lerobot.processor import PolicyProcessorPipeline, TransitionKey
 
-from lerobot_attention_dp3.faults import SAFETY_CHANNEL_KEY
+from lerobot_attention_dp3.faults import MASK_REUSED_KEY, SAFETY_CHANNEL_KEY
 from lerobot_attention_dp3.keys import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
+from lerobot_attention_dp3.perception import geometry
 from lerobot_attention_dp3.perception.segmentation import SegmentationError, Segmenter
 from lerobot_attention_dp3.processor_attention_dp3 import (
     AttentionDP3ObservationProcessorStep,
@@ -443,6 +444,48 @@ def test_observation_masks_take_the_fault_path_when_safety_steps_can_hold(frame)
     assert (step.mask_fault.reused, step.mask_fault.held, step.mask_fault.faults) == (2, 3, 1)
     step.reset()
     assert not run(step, {**rgb_obs(frame), MASK: empty})[MASK].any()  # no safety steps: as it came
+
+
+def test_a_reused_mask_is_lifted_only_where_the_target_was(calib, scene):
+    """A mask reused after a miss shows the target where it was in the image; an object that has moved in
+    front of it since (the gripper) must not become the target. On the tick whose mask was missed, a
+    cube 17 cm in front of the target covers part of it in the image."""
+    eye, target = calib.T_base_color[:3, 3], scene.centres[0]
+    blocker = eye + 0.7 * (target - eye) + np.array([0.0, 0.015, 0.0])  # covering part of it
+    covered = Scene(np.vstack([scene.centres, blocker]), np.vstack([scene.colours, [[40, 90, 200]]]))
+    before, after = rollout_obs(render(scene, calib)), rollout_obs(render(covered, calib))
+    after[MASK] = torch.zeros_like(after[MASK])  # the segmenter missed the target on this tick
+
+    segment = segmentation_step(n_obs_steps=1, n_action_steps=1, fps=10.0, fault_reuse_s=1.0)
+    lift = make_step(calib, fps=10.0)
+    fields = []
+    for observation in (before, after):
+        out = lift(segment(with_channel({**rgb_obs(render(scene, calib)), **observation}, SafetyChannel())))
+        assert MASK_REUSED_KEY not in out[TransitionKey.COMPLEMENTARY_DATA]  # never reaches the batch
+        fields.append(out[TransitionKey.OBSERVATION][OBS_ATTENTION_FIELDS][0])
+        points = out[TransitionKey.OBSERVATION][OBS_POINT_CLOUD][0]
+    assert segment.mask_fault.reused == 1
+
+    # The same depth with the old mask lifted in the image only, as before this rule: the blocker's points
+    # fall inside the old mask and would be the target.
+    image_only = run(make_step(calib), {DEPTH: after[DEPTH], MASK: before[MASK]})
+    assert torch.equal(image_only[OBS_POINT_CLOUD][0], points)  # the same sampled cloud
+    on_blocker = cube_distance(points, blocker) < 0.004
+    on_target = cube_distance(points, target) < 0.004
+    assert on_blocker.sum() >= 20 and on_target.sum() >= 5
+    assert (image_only[OBS_ATTENTION_FIELDS][0][on_blocker, 0] == 1).sum() >= 10
+    # Lifted where the target was: the blocker is background, what is seen of the target stays target.
+    assert (fields[1][on_blocker] == torch.tensor([0.0, 0.0, 1.0])).all()
+    lifted = fields[1][:, 0] == 1
+    assert lifted.any() and (lifted <= on_target).all()
+    assert torch.equal(fields[1][on_target], image_only[OBS_ATTENTION_FIELDS][0][on_target])
+
+
+def test_near_points_hand_values():
+    points = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.013], [0.2, 0.0, 0.0]])
+    reference = torch.tensor([[0.0, 0.0, 0.002], [0.2, 0.006, 0.007]])  # 2, 11 and 9.2 mm away
+    assert geometry.near_points(points, reference, 0.01).tolist() == [True, False, True]
+    assert not geometry.near_points(points, reference[:0], 0.01).any()
 
 
 def test_segmentation_errors_raise_where_nothing_can_hold(frame):

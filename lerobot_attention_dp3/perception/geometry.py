@@ -276,6 +276,22 @@ def lookup(image: Tensor, uv: Tensor, visible: Tensor) -> Tensor:
     return torch.where(visible, values, torch.zeros_like(values))
 
 
+def near_points(points: Tensor, reference: Tensor, radius_m: float) -> Tensor:
+    """Which points lie within ``radius_m`` of any reference point.
+
+    Args:
+        points: (N, 3) points, metres.
+        reference: (M, 3) points in the same frame, metres; M may be 0 (then no point is near).
+        radius_m: the distance bound, metres.
+
+    Returns:
+        (N,) bool.
+    """
+    if reference.shape[0] == 0:
+        return torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+    return torch.cdist(points, reference).amin(dim=1) <= radius_m
+
+
 def tri_field(lifted_mask: Tensor, saliency: Tensor) -> Tensor:
     """The three attention fields of paper eqs. 3-5.
 

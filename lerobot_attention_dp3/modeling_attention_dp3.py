@@ -571,6 +571,7 @@ class DP3Policy(PreTrainedPolicy):
         self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self._observation_keys}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
         self._warned_rtc_frames = False
+        self._held = False
         chunk_schedule(self.config.camera).reset()
 
     def _inference_model(self) -> DP3Model:
@@ -706,11 +707,14 @@ class DP3Policy(PreTrainedPolicy):
                 )
         _check_finite(batch, self._observation_keys)
         self._queues = populate_queues(self._queues, batch)
+        schedule = chunk_schedule(self.config.camera)
+        if self._held and not schedule.holding:
+            self._queues[ACTION].clear()  # the hold is over: plan again from this tick (ChunkSchedule)
+        self._held = schedule.holding
         if len(self._queues[ACTION]) == 0:
             self._queues[ACTION].extend(self.predict_action_chunk(batch, noise=noise).transpose(0, 1))
         action = self._queues[ACTION].popleft()
         # The next tick's observation is read if the chunk after this one starts within n_obs_steps ticks.
-        schedule = chunk_schedule(self.config.camera)
         schedule.next_read, schedule.ticks_per_call = len(self._queues[ACTION]) < self.config.n_obs_steps, 1
         return action
 

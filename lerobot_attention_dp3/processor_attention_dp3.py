@@ -367,7 +367,9 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
             self._last = (observation[OBS_POINT_CLOUD], observation.get(OBS_ATTENTION_FIELDS))
             self._track_fault(channel)
             self.cloud_fault.publish()
-            self._tick += chunk_schedule(self.camera).ticks_per_call
+            schedule = chunk_schedule(self.camera)
+            schedule.holding = channel is not None and channel.hold_reason is not None
+            self._tick += schedule.ticks_per_call
         return observation
 
     def _frames(

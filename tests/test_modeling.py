@@ -300,6 +300,31 @@ def test_select_action_uses_the_executed_part_of_the_chunk():
     torch.testing.assert_close(first, trajectory[:, 1], rtol=1e-5, atol=1e-5)
 
 
+def test_the_policy_plans_again_on_the_first_tick_after_a_hold(monkeypatch):
+    """The preprocessor says in the chunk schedule when the arm holds; the rest of a chunk planned before
+    or during the hold is dropped on the first tick after it, and a new chunk is planned from that tick."""
+    from lerobot_attention_dp3.chunk_schedule import chunk_schedule
+
+    policy = AttentionDP3Policy(config()).eval()
+    policy.reset()
+    plans = []
+    real = policy.predict_action_chunk
+    monkeypatch.setattr(policy, "predict_action_chunk", lambda b, noise=None: plans.append(1) or real(b))
+    obs = {k: v[:, -1] for k, v in batch(b=1).items() if k != "action"}
+    schedule = chunk_schedule(policy.config.camera)
+    n = policy.config.n_action_steps
+    held = [False, True, True, False] + [False] * n  # a hold on ticks 1-2, in the first chunk
+    for tick, holding in enumerate(held):
+        schedule.holding = holding
+        policy.select_action(obs)
+        if tick == 2:
+            assert len(plans) == 1  # the hold itself plans nothing new
+    # chunks at tick 0, at tick 3 (the hold is over) and n ticks later, on the last tick
+    assert len(plans) == 3 and len(policy._queues["action"]) == n - 1
+    policy.reset()
+    assert not schedule.holding
+
+
 def test_same_noise_same_actions():
     policy = AttentionDP3Policy(config()).eval()
     noise = torch.randn(2, 16, ACTION_DIM)

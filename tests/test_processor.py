@@ -5,6 +5,7 @@ import pytest
 import torch
 from lerobot.processor import PolicyProcessorPipeline, TransitionKey
 
+from lerobot_attention_dp3.chunk_schedule import chunk_schedule
 from lerobot_attention_dp3.faults import MASK_REUSED_KEY, SAFETY_CHANNEL_KEY
 from lerobot_attention_dp3.keys import OBS_ATTENTION_FIELDS, OBS_POINT_CLOUD
 from lerobot_attention_dp3.perception import geometry
@@ -360,18 +361,21 @@ def test_empty_clouds_reuse_the_last_points_for_a_bounded_time_then_hold(calib, 
 
     step = make_step(calib, fault_reuse_s=0.1, fps=30.0)
     step(with_channel(obs, SafetyChannel()))
-    reasons = []
+    reasons, holding = [], []
     for _ in range(5):
         channel = SafetyChannel()  # the guard gives every tick a fresh hold reason
         out = step(with_channel(blank, channel))
         assert SAFETY_CHANNEL_KEY not in out[TransitionKey.COMPLEMENTARY_DATA]  # never reaches the batch
         assert torch.equal(out[TransitionKey.OBSERVATION][OBS_POINT_CLOUD], good[OBS_POINT_CLOUD])
         reasons.append(channel.hold_reason)
+        holding.append(chunk_schedule("front").holding)  # what the policy reads after the step
     assert reasons[:3] == [None] * 3
     assert all("point cloud has failed" in r and "workspace_min/max" in r for r in reasons[3:])
+    assert holding == [False] * 3 + [True] * 2
     channel = SafetyChannel()
     step(with_channel(obs, channel))  # recovered: the arm goes on
     assert channel.hold_reason is None and step.cloud_fault.held == 2 and step.cloud_fault.reused == 3
+    assert not chunk_schedule("front").holding
 
 
 class ScriptedSegmenter(Segmenter):

@@ -228,7 +228,9 @@ def test_bad_frames_hold_the_arm(fault, checkpoint, hardware, tmp_path, monkeypa
     assert ticks.guard.holds == 5 + fault_ticks - first_hold
     assert ticks.action_step.holds == ticks.guard.holds
     assert_safe(goals, safety_limits(checkpoint), bus.start)
-    assert ticks.chunk_ticks == [0, 8, 16]  # the policy kept its cadence through the fault
+    # The policy kept its cadence through the hold (a chunk at tick 8), then dropped the rest of that
+    # chunk and planned again on the first tick after the hold.
+    assert ticks.chunk_ticks == [0, 8, 5 + fault_ticks]
 
 
 @pytest.mark.parametrize("fault", ["nothing_found", "segmenter_error"])
@@ -265,7 +267,8 @@ def test_segmentation_faults_reuse_the_mask_then_hold_until_it_recovers(
     assert ticks.action_step.holds == 7 and ticks.guard.holds == 0
     assert (segmentation.mask_fault.reused, segmentation.mask_fault.held) == (3, 7)
     assert not segmentation.mask_fault.failing
-    assert ticks.chunk_ticks == [0, 8, 16, 24]  # the policy kept its cadence through the hold
+    # The policy kept its cadence through the hold, then planned again on tick 17, the first after it.
+    assert ticks.chunk_ticks == [0, 8, 16, 17]
     assert_safe(goals, safety_limits(checkpoint), bus.start)
 
 

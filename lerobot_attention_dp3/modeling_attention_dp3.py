@@ -923,7 +923,10 @@ class AttentionDP3Policy(DP3Policy):
         lines = [
             f"- Target mask `{c.mask_key}` from a segmenter, prompted with the task"
             + (f" (trained on: {', '.join(repr(t) for t in tasks)})" if tasks else "")
-            + f"; fields {c.fields}, {c.fusion} fusion, {c.field_encoder} field encoder"
+            + f"; fields {c.fields}, {c.fusion} fusion, {c.field_encoder} field encoder",
+            "- Field encoders: `scalar` is the paper's (max-pooled scalar fields, which cannot say where "
+            "the target is, so under clutter it does no better than dp3); `gated`, the plugin's default, "
+            "weighs the point features by the fields and wins under clutter (the plugin's BENCHMARKS.md)",
         ]
         if c.mask_source == "observation":
             lines.append(

@@ -664,5 +664,6 @@ def test_model_card_says_what_the_policy_needs(monkeypatch):
     assert "--mask-source grounded_sam2" in text and "--push-to-hub" in text
     assert "hf download IDEA-Research/grounding-dino-tiny" in text
     assert "hf download facebook/sam2.1-hiera-tiny" in text
+    assert "gated field encoder" in text and "`scalar` is the paper's" in text  # which model this is
     dp3_text = DP3Policy(config(DP3Config)).requirements_markdown()
     assert "_mask" not in dp3_text and "`dp3` policy" in dp3_text and "hf download" not in dp3_text

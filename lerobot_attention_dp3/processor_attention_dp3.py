@@ -497,20 +497,19 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
         where they were."""
         depth_m = geometry.depth_to_metres(depth, unit_m, self.max_depth_m)
         rollout = not training and mask is not None
-        candidates = self._frame(depth_m, mask, const, lift=self.target_points > 0 or rollout)
+        remember = rollout and not reused  # a fresh mask: remember where its target points are
+        candidates = self._frame(depth_m, mask, const, lift=self.target_points > 0 or remember)
         if candidates is None:
             return self._empty(index, depth_m, training)
         points, on_target = candidates
-        target_before = None
-        if rollout and reused:
-            target_before = self._target_before.get(index)
-            if target_before is not None:
-                on_target = self._keep_where_target_was(points, on_target, target_before)
-        elif rollout:
+        target_before = self._target_before.get(index) if rollout and reused else None
+        if remember:
             target = points[on_target]
             self._target_before[index] = target[
                 geometry.even_subset(target.shape[0], REMEMBERED_TARGET_POINTS, target.device)
             ]
+        elif target_before is not None and on_target.numel():  # lifted for target_points' sampling
+            on_target = self._keep_where_target_was(points, on_target, target_before)
         cloud = self._sample(points, on_target)
         return cloud, (self._fields(cloud, mask, const, target_before) if mask is not None else None)
 

@@ -54,10 +54,15 @@ What happens in each case (all at rollout; training batches, which carry an acti
 - **Fault on the very first tick** (no earlier good observation to hold with): the guard raises
   :class:`UnsafeObservationError`, LeRobot ends the rollout before any command reaches the motors.
 
-"Hold" means: the command is this tick's measured joint position (the last command when this tick's
-reading is not finite, the last finite reading before any command), rate-limited like any command, so
-the arm stops where it is; the policy keeps its observation history (the substituted frames) and
-the action chunk in flight continues, rate-limited, once the fault clears.
+"Hold" means: the command is the joint position measured on the hold's first tick (the last command
+when that reading is not finite, the last finite reading before any command), rate-limited like any
+command, and it stays that position until the hold ends, so the arm stops where it is. Sending each
+tick's reading instead lets a joint that carries load creep: a position servo settles a little short of
+its target under load, and re-sending the reading makes each tick's shortfall the next target (in the
+simulator the shoulder sank 7.5 degrees in a half-second hold at an episode's start, and the chunk
+planned from that pose never opened the gripper). The policy keeps
+its observation history (the substituted frames); after a hold the guard or a perception step asked
+for, it plans a new chunk (``ChunkSchedule.holding``).
 
 ``attention-dp3-safety --checkpoint DIR [--max-speed ... --fps 30]`` adds or retunes the steps in a saved
 checkpoint (:mod:`lerobot_attention_dp3.robot.safety`; limits are read from the checkpoint's own action
@@ -390,6 +395,25 @@ class AttentionDP3ActionSafetyStep(PolicyActionProcessorStep):
 
     def reset(self) -> None:
         self._last: Tensor | None = None
+        self._hold_at: Tensor | None = None  # (B, A) each held row's hold position, NaN for the others
+
+    def _hold_position(self, hold: Tensor, measured: Tensor | None, measured_now: Tensor | None) -> Tensor:
+        """``(B, A)`` where each row in ``hold`` (``(B,)`` bool) holds: the position of its hold's first
+        tick (this tick's reading, else where the arm was last sent, else the last reading), kept while
+        the hold lasts; NaN for the rows that do not hold."""
+        if measured is None:
+            position = self._last
+        elif self._last is None:
+            position = measured
+        else:
+            position = torch.where(measured_now[:, None], measured, self._last)
+        if position is None:
+            return torch.full((hold.shape[0], len(self.max_speed)), torch.nan)
+        if self._hold_at is not None and self._hold_at.shape == position.shape:
+            started = torch.isfinite(self._hold_at).all(dim=-1)
+            position = torch.where(started[:, None], self._hold_at, position)
+        self._hold_at = torch.where(hold[:, None], position, torch.nan)
+        return self._hold_at
 
     def action(self, action: PolicyAction) -> PolicyAction:
         if action.shape[-1] != len(self.max_speed):
@@ -423,17 +447,13 @@ class AttentionDP3ActionSafetyStep(PolicyActionProcessorStep):
         hold = ~finite if channel.hold_reason is None else torch.ones_like(finite)
         if bool(hold.any()):
             reason = channel.hold_reason or "non-finite action from the policy"
-            # Where each arm is: this tick's reading, else where it was last sent, else the last reading.
-            if measured is None:
-                position = self._last
-            elif self._last is None:
-                position = measured
-            else:
-                position = torch.where(channel.measured_now[:, None], measured, self._last)
-            if position is None or not bool(torch.isfinite(position[hold]).all()):
+            position = self._hold_position(hold, measured, channel.measured_now)
+            if not bool(torch.isfinite(position[hold]).all()):
                 raise FloatingPointError(f"{reason} and no measured position to hold; not sending it.")
             target[hold] = position[hold]
             self.holds += 1
+        else:
+            self._hold_at = None
         before = target.clone()
         target = torch.clamp(target, self._lo, self._hi)
         reference = self._last if self._last is not None else measured

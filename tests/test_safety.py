@@ -65,6 +65,26 @@ def test_every_row_of_a_batch_is_limited_and_held_on_its_own():
     torch.testing.assert_close(chunk[:, :, 1], torch.tensor([[50.0, 50.0], [0.0, 0.0]]))
 
 
+def test_a_hold_keeps_the_position_of_its_first_tick():
+    guard, step = pair("creep", max_speed=[100.0, 100.0])
+    observe(guard, [[10.0, 50.0]])
+    torch.testing.assert_close(step.action(torch.tensor([[12.0, 50.0]])), torch.tensor([[12.0, 50.0]]))
+    # A three-tick hold while the loaded joint reads lower and lower (a servo settling short under load):
+    # every held command is the first held tick's reading, not the tick's own.
+    for reading in (11.0, 9.0, 7.0):
+        observe(guard, [[reading, 50.0]])
+        guard.shared.hold("the target mask has failed")
+        torch.testing.assert_close(step.action(torch.tensor([[40.0, 0.0]])), torch.tensor([[11.0, 50.0]]))
+    assert step.holds == 3
+    # The hold ends: the policy's action, rate-limited from the held command (10 per tick at 10 Hz).
+    observe(guard, [[7.0, 50.0]])
+    torch.testing.assert_close(step.action(torch.tensor([[40.0, 50.0]])), torch.tensor([[21.0, 50.0]]))
+    # A later hold starts again from its own first reading.
+    observe(guard, [[20.0, 50.0]])
+    guard.shared.hold("the point cloud has failed")
+    torch.testing.assert_close(step.action(torch.tensor([[40.0, 50.0]])), torch.tensor([[20.0, 50.0]]))
+
+
 def test_two_loads_of_one_checkpoint_keep_separate_state():
     # Both loads store the same channel id (it is saved in the checkpoint).
     guard_a, step_a = pair("same_checkpoint")

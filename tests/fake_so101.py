@@ -87,7 +87,8 @@ def safety_limits(checkpoint: Path) -> dict[str, np.ndarray]:
 
 
 class FakeBus:
-    """The parts of LeRobot's MagicMock bus pattern we need, plus an ideal servo (present = last goal)."""
+    """The parts of LeRobot's MagicMock bus pattern we need, plus a servo that reaches each goal (less
+    ``sag``: per motor, how far a loaded joint settles short of its goal)."""
 
     def __init__(self, motors, start: np.ndarray):
         self.mock = MagicMock(name="FeetechMotorsBus")
@@ -96,6 +97,7 @@ class FakeBus:
         self.start = start
         self.present = dict(zip(MOTORS, start.tolist(), strict=True))
         self.nan_reads = 0  # the next this-many reads return NaN for elbow_flex
+        self.sag: dict[str, float] = {}
 
         def connect(*args, **kwargs):
             self.mock.is_connected = True
@@ -113,7 +115,7 @@ class FakeBus:
 
         def sync_write(name, values, *args, **kwargs):
             assert name == "Goal_Position"
-            self.present.update(values)
+            self.present.update({motor: goal - self.sag.get(motor, 0.0) for motor, goal in values.items()})
 
         @contextmanager
         def torque_disabled(*args, **kwargs):

@@ -255,15 +255,20 @@ def test_segmentation_faults_reuse_the_mask_then_hold_until_it_recovers(
     bus = holder["bus"]
     ticks.run(5)
     frames.target_visible = False  # ticks 5-16; the policy next reads a frame on tick 7
-    ticks.run(12)
+    ticks.run(5)
+    bus.sag = {"shoulder_lift": 0.02}  # from tick 10 the shoulder settles 0.02 short of each goal
+    ticks.run(7)
+    sagged = bus.present["shoulder_lift"]
     frames.target_visible = True
     ticks.run(N_ACTION_STEPS)
     goals = bus.goals()
     assert len(goals) == 17 + N_ACTION_STEPS
     # Ticks 7-9 reuse the last good mask and move on; from tick 10 the arm holds until tick 17 finds
-    # the target again.
+    # the target again, at the position read on tick 10 (tick 9's goal, reached): the sagging shoulder
+    # does not pull the held command down with it.
     for i in range(10, 17):
         np.testing.assert_allclose(as_array(goals[i]), as_array(goals[9]), atol=1e-6, err_msg=f"tick {i}")
+    assert sagged == pytest.approx(goals[16]["shoulder_lift"] - 0.02)
     assert ticks.action_step.holds == 7 and ticks.guard.holds == 0
     assert (segmentation.mask_fault.reused, segmentation.mask_fault.held) == (3, 7)
     assert not segmentation.mask_fault.failing
@@ -296,14 +301,17 @@ def test_policy_exception_ends_stock_rollout_and_holds_with_the_wrapper(
     make_holding(ctx)
     ticks.strategy._engine = ctx.policy.inference
     held_at = as_array(bus.present)
+    bus.sag = {"shoulder_lift": 0.02, "elbow_flex": -0.01}  # loaded joints settle short of each goal
     ticks.run(2)
-    for goal in bus.goals()[-2:]:
+    bus.sag = {}  # the load is gone before the hold ends: the arm is back where the held command says
+    ticks.run(1)
+    for goal in bus.goals()[-3:]:  # every held tick sends the first one's reading, not its own
         np.testing.assert_allclose(as_array(goal), held_at, atol=1e-5)
-    assert ctx.policy.inference.faults == 2
+    assert ctx.policy.inference.faults == 3
     ctx.policy.policy.predict_action_chunk = counted
     ticks.run(3)
     # After a fault the policy was reset: a fresh chunk comes on the first good tick.
-    assert ticks.chunk_ticks == [0, N_ACTION_STEPS + 2]
+    assert ticks.chunk_ticks == [0, N_ACTION_STEPS + 3]
     assert_safe(bus.goals(), safety_limits(checkpoint), bus.start)
 
 

@@ -8,9 +8,9 @@ built by LeRobot's ``build_rollout_context`` and two thin wrappers are put aroun
   those positions and an all-zero depth frame, which the checkpoint's ``attention_dp3_observation_guard``
   treats as a lost frame: the arm holds (see :mod:`lerobot_attention_dp3.safety_steps`).
 - :class:`HoldingInferenceEngine` around the sync inference engine: when preprocessing, the policy or
-  the postprocessor raises, the command for that tick is the measured joint position of the frame
-  (the arm holds) and the policy and its processors are reset, so the next good tick samples a fresh
-  chunk from fresh observations.
+  the postprocessor raises, the command for that tick is the joint position measured on the first
+  failing tick (the arm holds there, as the safety steps hold) and the policy and its processors are
+  reset, so the next good tick samples a fresh chunk from fresh observations.
 
 Either wrapper re-raises after ``MAX_FAULT_TICKS`` consecutive faults (or when the motors themselves
 cannot be read): the rollout then ends as in ``lerobot-rollout``, returning to the start pose if
@@ -76,9 +76,10 @@ class HoldingRobot(ThreadSafeRobot):
 class HoldingInferenceEngine(InferenceEngine):
     """Wraps an inference engine: an exception in ``get_action`` gives the hold command for that tick.
 
-    The hold command is the frame's ``observation.state`` (measured joint positions) mapped to
-    ``ordered_action_keys`` by name, or the last action returned when the state is not finite.
-    ``faults`` counts the ticks held.
+    The hold command is the ``observation.state`` (measured joint positions) of the first of the
+    consecutive failing ticks, mapped to ``ordered_action_keys`` by name, or the last action returned
+    when that state is not finite; it stays the same while the faults last, so a loaded joint does not
+    creep (see :mod:`lerobot_attention_dp3.safety_steps`, "Hold"). ``faults`` counts the ticks held.
     """
 
     def __init__(
@@ -98,6 +99,7 @@ class HoldingInferenceEngine(InferenceEngine):
         self._state_index = [state_names.index(k) for k in ordered_action_keys]
         self._consecutive = 0
         self._last: torch.Tensor | None = None
+        self._hold_at: torch.Tensor | None = None
 
     def start(self) -> None:
         self.engine.start()
@@ -130,7 +132,9 @@ class HoldingInferenceEngine(InferenceEngine):
             action = self.engine.get_action(obs_frame)
         except Exception as error:
             self._consecutive += 1
-            hold = self._hold(obs_frame)
+            if self._consecutive == 1:
+                self._hold_at = self._hold(obs_frame)
+            hold = self._hold_at
             if hold is None or self._consecutive > self.max_fault_ticks:
                 raise
             self.faults += 1

@@ -60,9 +60,9 @@ command, and it stays that position until the hold ends, so the arm stops where 
 tick's reading instead lets a joint that carries load creep: a position servo settles a little short of
 its target under load, and re-sending the reading makes each tick's shortfall the next target (in the
 simulator the shoulder sank 7.5 degrees in a half-second hold at an episode's start, and the chunk
-planned from that pose never opened the gripper). The policy keeps
-its observation history (the substituted frames); after a hold the guard or a perception step asked
-for, it plans a new chunk (``ChunkSchedule.holding``).
+planned from that pose never opened the gripper). The policy keeps its observation history (the
+substituted frames); after a hold the guard or a perception step asked for, it plans a new chunk
+(``ChunkSchedule.holding``).
 
 ``attention-dp3-safety --checkpoint DIR [--max-speed ... --fps 30]`` adds or retunes the steps in a saved
 checkpoint (:mod:`lerobot_attention_dp3.robot.safety`; limits are read from the checkpoint's own action

@@ -508,7 +508,7 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
             self._target_before[index] = target[
                 geometry.even_subset(target.shape[0], REMEMBERED_TARGET_POINTS, target.device)
             ]
-        elif target_before is not None and on_target.numel():  # lifted for target_points' sampling
+        elif target_before is not None and self.target_points > 0:  # lifted for target_points' sampling
             on_target = self._keep_where_target_was(points, on_target, target_before)
         cloud = self._sample(points, on_target)
         return cloud, (self._fields(cloud, mask, const, target_before) if mask is not None else None)

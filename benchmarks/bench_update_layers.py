@@ -37,7 +37,7 @@ def main() -> None:
         for gemm in (False, True):
             policy = cls(config(cfg_cls, unet_preset="small"))
             if gemm:
-                use_matmul_convs(policy.model.unet, pack_weights=False)
+                use_matmul_convs(policy.model.unet, None)
             variants[gemm] = (policy, torch.optim.AdamW(policy.parameters(), lr=1e-4), [])
         for _ in range(args.rounds):
             for policy, optimizer, times in variants.values():

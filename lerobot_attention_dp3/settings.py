@@ -27,8 +27,8 @@ FUSIONS = ("late", "shared", "early")
 FIELD_ENCODERS = ("scalar", "geometric", "gated", "anchored")
 # The field encoders that pool the point encoder's own features (GatedFieldPooling): late fusion only.
 GATED_FIELD_ENCODERS = ("gated", "anchored")
-# "auto": float32, or bfloat16 where it times clearly faster on a CPU with native bf16 instructions
-# (lerobot_attention_dp3.inference.cpu.candidate_dtypes).
+# "auto": bfloat16 for a large U-Net on a CPU with native bf16 instructions, float32 otherwise
+# (lerobot_attention_dp3.inference.cpu.inference_dtype).
 INFERENCE_DTYPES = ("auto", "float32", "bfloat16")
 
 
@@ -275,14 +275,14 @@ class InferenceSettings:
         fast_inference: sample through :mod:`lerobot_attention_dp3.inference`'s kernels on a copy of the
             U-Net (default true: convolutions as GEMMs on CPU, each FiLM product once per chunk); false
             samples with LeRobot's stock layers, as trained.
-        inference_dtype: ``auto`` (default: on a CPU with native bf16 instructions, AVX-512 BF16, AMX or
-            Arm BF16, the first chunk times float32 and bfloat16 and takes bf16 where it is 1.5x faster;
-            float32 elsewhere, CUDA included), ``float32`` or ``bfloat16``. Checkpoints saved before
-            ``auto`` keep the precision they saved.
-        cpu_packed_weights: CPU inference may use pre-packed copies of the U-Net's large weights (MKL for
-            float32, oneDNN for bfloat16; default true): the first chunk times a U-Net call with and
-            without them and keeps the faster, logged (faster on an Intel Xeon, slower on an AMD EPYC:
-            BENCHMARKS.md); false never packs (one copy).
+        inference_dtype: ``auto`` (default: bfloat16 on a CPU with native bf16 instructions, AVX-512 BF16,
+            AMX or Arm BF16, for a U-Net of more than 256 MB of float32 weights such as DP3's, where it is
+            1.6-2x faster; float32 elsewhere, CUDA and the small presets included), ``float32`` or
+            ``bfloat16``. Checkpoints saved before ``auto`` keep the precision they saved.
+        cpu_packed_weights: CPU inference may use pre-packed copies of the U-Net's large weights (MKL's or
+            oneDNN's for float32, oneDNN's for bfloat16; default true): the first chunk times a U-Net
+            call without them and with each, and keeps the fastest, logged (MKL's on an Intel Xeon,
+            oneDNN's on an AMD EPYC: BENCHMARKS.md); false never packs (one copy).
         compile_model: torch.compile the U-Net that samples actions (default false; inductor with frozen
             weights). The first chunk compiles (35-60 s at DP3's U-Net on a 2-core CPU), again after a
             weight change or for a new batch size: meant for rollout, where ``lerobot-rollout

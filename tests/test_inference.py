@@ -19,6 +19,7 @@ from lerobot_attention_dp3.inference import (
     MatmulConvTranspose1d,
     cpu,
 )
+from lerobot_attention_dp3.inference.gemm import PackedGemm
 from tests.test_modeling import ACTION_DIM, batch, config
 
 
@@ -117,23 +118,25 @@ def test_matmul_conv_transpose_equals_torch(cin, cout, kernel, stride, padding, 
         assert torch.allclose(grad_fast, torch.autograd.grad(conv(x).sum(), x)[0], atol=1e-5)
 
 
-def packed_dtypes():
+def packed_gemms():
+    """Every (dtype, pre-packed GEMM) the test suite knows, skipped where this torch lacks it."""
     return [
         pytest.param(
-            d, marks=pytest.mark.skipif(d not in PACKED_GEMMS, reason=f"no packed {d} GEMM here")
+            d, name,
+            marks=pytest.mark.skipif(name not in PACKED_GEMMS.get(d, {}), reason=f"no {name} {d} GEMM here"),
         )
-        for d in (torch.float32, torch.bfloat16)
+        for d, name in ((torch.float32, "mkl"), (torch.float32, "onednn"), (torch.bfloat16, "onednn"))
     ]
 
 
-@pytest.mark.parametrize("dtype", packed_dtypes())
-def test_packed_weights_follow_weight_updates_and_stay_out_of_copies(dtype):
+@pytest.mark.parametrize(("dtype", "packing"), packed_gemms())
+def test_packed_weights_follow_weight_updates_and_stay_out_of_copies(dtype, packing):
     import copy
 
     conv = torch.nn.Conv1d(32, 64, 5, 1, 2).to(dtype)
     fast = MatmulConv1d(32, 64, 5, 1, 2).to(dtype)
     fast.load_state_dict(conv.state_dict())
-    fast.pack_weights = True
+    fast.packing = packing
     fast.PACK_MIN_WEIGHTS = 0  # this test's weight is small; the policy packs only large ones
     tol = {"atol": 1e-4} if dtype == torch.float32 else {"atol": 0.1, "rtol": 0.02}
     first_tol = {"atol": 1e-5} if dtype == torch.float32 else tol
@@ -153,6 +156,13 @@ def test_packed_weights_follow_weight_updates_and_stay_out_of_copies(dtype):
         # Another row count repacks rather than multiplying with the wrong layout.
         x3 = torch.randn(3, 32, 8).to(dtype)
         assert torch.allclose(fast(x3).float(), conv(x3).float(), **tol)
+        assert fast._packed[0][:3] == (24, dtype, packing)
+        # Another GEMM repacks in its own layout; none gives the plain product.
+        for other in (*PACKED_GEMMS[dtype], None):
+            fast.packing = other
+            assert torch.allclose(fast(x3).float(), conv(x3).float(), **tol)
+            assert other is None or fast._packed[0][2] == other
+        fast.packing = packing
     assert set(fast.state_dict()) == {"weight", "bias"}
     assert copy.deepcopy(fast)._packed is None and fast._packed is not None
     # Training (gradients on) never uses the packed copy.
@@ -160,10 +170,11 @@ def test_packed_weights_follow_weight_updates_and_stay_out_of_copies(dtype):
     torch.autograd.grad(fast(x).sum(), x)
 
 
-@pytest.mark.parametrize("dtype", packed_dtypes())
-def test_packed_and_unpacked_policies_give_the_same_actions(dtype, monkeypatch):
+@pytest.mark.parametrize(("dtype", "packing"), packed_gemms())
+def test_packed_and_unpacked_policies_give_the_same_actions(dtype, packing, monkeypatch):
     monkeypatch.setattr(GemmInference, "PACK_MIN_WEIGHTS", 0)  # pack the tiny preset's layers too
     monkeypatch.setattr(cpu, "MIN_PACKING_SPEEDUP", 0.0)  # the packed path wins whatever the timing says
+    monkeypatch.setitem(PACKED_GEMMS, dtype, {packing: PACKED_GEMMS[dtype][packing]})  # the one to test
     name = "float32" if dtype == torch.float32 else "bfloat16"
     torch.manual_seed(0)
     packed = DP3Policy(config(DP3Config, inference_dtype=name)).eval()
@@ -176,7 +187,7 @@ def test_packed_and_unpacked_policies_give_the_same_actions(dtype, monkeypatch):
     def layers(policy):
         return [m for m in inference_unet(policy).modules() if isinstance(m, GemmInference)]
 
-    assert all(m._packed is not None and m._packed[0][1] == dtype for m in layers(packed))
+    assert all(m._packed is not None and m._packed[0][1:3] == (dtype, packing) for m in layers(packed))
     assert not any(m._packed is not None for m in layers(plain))
     assert torch.allclose(a, b, atol=1e-4 if dtype == torch.float32 else 0.02)
 
@@ -360,34 +371,43 @@ def test_lerobot_rollout_compile_wrapper_leaves_the_policy_method_eager():
     assert graphs == []
 
 
-def test_auto_precision_tries_bf16_only_on_a_cpu_with_bf16_units(monkeypatch):
+def test_auto_precision_is_bf16_for_large_unets_on_a_cpu_with_bf16_units(monkeypatch):
     assert cpu.cpuinfo_has_bf16("processor : 0\nflags : fpu sse2 avx512f avx512_bf16 amx_tile\n")
     assert cpu.cpuinfo_has_bf16("Features : fp asimd sve bf16 i8mm\n")
     assert not cpu.cpuinfo_has_bf16("flags : fpu sse2 avx2 avx512f avx512bw\nmodel name : bf16 chip\n")
     on_cpu, on_cuda = torch.device("cpu"), torch.device("cuda")
-    assert cpu.candidate_dtypes("float32", on_cpu, True) == [torch.float32]
-    assert cpu.candidate_dtypes("bfloat16", on_cuda, True) == [torch.bfloat16]
+    large, small = 1_020_000_000, 22_000_000  # DP3's U-Net and the small preset, float32 bytes
+    assert cpu.inference_dtype("float32", on_cpu, True, large) == (torch.float32, "inference_dtype=float32")
+    assert cpu.inference_dtype("bfloat16", on_cuda, True, small)[0] == torch.bfloat16
     monkeypatch.setattr(cpu, "native_bf16_cpu", lambda: False)
-    assert cpu.candidate_dtypes("auto", on_cpu, True) == [torch.float32]
+    assert cpu.inference_dtype("auto", on_cpu, True, large) == (
+        torch.float32, "auto: float32, no native bf16 GEMM on this CPU")
     monkeypatch.setattr(cpu, "native_bf16_cpu", lambda: True)
-    assert cpu.candidate_dtypes("auto", on_cuda, True) == [torch.float32]
-    assert cpu.candidate_dtypes("auto", on_cpu, False) == [torch.float32]  # LeRobot's bf16 convs are slow
-    both = [torch.float32, torch.bfloat16] if torch.bfloat16 in PACKED_GEMMS else [torch.float32]
-    assert cpu.candidate_dtypes("auto", on_cpu, True) == both
+    assert cpu.inference_dtype("auto", on_cuda, True, large) == (torch.float32, "auto: float32 on cuda")
+    # LeRobot's stock bf16 convolutions are slow on CPU.
+    assert cpu.inference_dtype("auto", on_cpu, False, large)[0] == torch.float32
+    if torch.bfloat16 in PACKED_GEMMS:
+        assert cpu.inference_dtype("auto", on_cpu, True, large) == (
+            torch.bfloat16, "auto: bfloat16 for 973 MB of float32 U-Net weights on a CPU with native bf16 "
+            "units")
+        assert cpu.inference_dtype("auto", on_cpu, True, small) == (
+            torch.float32, "auto: float32 for 21 MB of float32 U-Net weights (bf16 from 256 MB)")
+        assert cpu.inference_dtype("auto", on_cpu, True, cpu.BF16_MIN_WEIGHT_BYTES)[0] == torch.float32
+        assert cpu.inference_dtype("auto", on_cpu, True, cpu.BF16_MIN_WEIGHT_BYTES + 4)[0] == torch.bfloat16
     with pytest.raises(ValueError, match=r"inference_dtype='fp16'.*auto, float32, bfloat16"):
-        cpu.candidate_dtypes("fp16", on_cpu, True)
+        cpu.inference_dtype("fp16", on_cpu, True, small)
     with pytest.raises(ValueError, match="inference_dtype='fp16'"):
         config(DP3Config, inference_dtype="fp16")
 
 
 def _timed_by_path(monkeypatch, seconds):
-    """Make choose_path's timing deterministic: a timed call "takes" ``seconds(dtype, packed)``, read off
-    the GEMM convolutions it ran through. Returns the list of the (dtype, packed) paths timed."""
+    """Make choose_path's timing deterministic: a timed call "takes" ``seconds(dtype, packing)``, read off
+    the GEMM convolutions it ran through. Returns the list of the (dtype, packing) paths timed."""
     timed, ran = [], []
     real_forward = MatmulConv1d.forward
 
     def forward(self, x):
-        ran.append((self.weight.dtype, self.pack_weights))
+        ran.append((self.weight.dtype, self.packing))
         return real_forward(self, x)
 
     def fastest_call_s(call, repeats=3):
@@ -402,45 +422,83 @@ def _timed_by_path(monkeypatch, seconds):
     return timed
 
 
-@pytest.mark.skipif(torch.float32 not in PACKED_GEMMS, reason="no packed float32 GEMM here")
-@pytest.mark.parametrize("packed_is_faster", [True, False])
-def test_packing_is_chosen_by_timing_once_and_logged(packed_is_faster, monkeypatch, caplog):
+FLOAT32_GEMMS = list(PACKED_GEMMS.get(torch.float32, {}))
+
+
+@pytest.mark.skipif(not FLOAT32_GEMMS, reason="no packed float32 GEMM here")
+@pytest.mark.parametrize("fastest", [None, *FLOAT32_GEMMS])
+def test_packing_is_chosen_by_timing_once_and_logged(fastest, monkeypatch, caplog):
     monkeypatch.setattr(GemmInference, "PACK_MIN_WEIGHTS", 0)
     policy = DP3Policy(config(DP3Config, inference_dtype="float32")).eval()
-    timed = _timed_by_path(monkeypatch, lambda dtype, packed: 0.5 if packed == packed_is_faster else 1.0)
+    timed = _timed_by_path(monkeypatch, lambda dtype, packing: 0.5 if packing == fastest else 1.0)
     with caplog.at_level(logging.INFO, logger=cpu.__name__):
         unet = inference_unet(policy)
-    assert timed == [(torch.float32, False), (torch.float32, True)]  # both paths, plain first
+    # Every path, plain first, each GEMM of this torch after it.
+    assert timed == [(torch.float32, None), *((torch.float32, name) for name in FLOAT32_GEMMS)]
     layers = [m for m in unet.modules() if isinstance(m, GemmInference)]
-    assert layers and all(m.pack_weights == packed_is_faster for m in layers)
-    assert list(policy._inference_unets.paths.values()) == [(torch.float32, packed_is_faster)]
-    chosen = "float32 with pre-packed weights" if packed_is_faster else "float32 plain"
-    plain_ms, packed_ms = (1000.0, 500.0) if packed_is_faster else (500.0, 1000.0)
-    assert (f"float32 plain {plain_ms} ms, float32 with pre-packed weights {packed_ms} ms; using {chosen}."
-            in caplog.text)
+    assert layers and all(m.packing == fastest for m in layers)
+    assert list(policy._inference_unets.paths.values()) == [(torch.float32, fastest)]
+    names = {None: "float32 plain", "mkl": "float32 with MKL pre-packed weights",
+             "onednn": "float32 with oneDNN pre-packed weights"}
+    times = ", ".join(f"{names[p]} {500.0 if p == fastest else 1000.0} ms" for p in (None, *FLOAT32_GEMMS))
+    assert f"{times}; using {names[fastest]}." in caplog.text
     with torch.no_grad():
         next(policy.model.unet.parameters()).add_(1e-3)
-    assert inference_unet(policy) is not unet and len(timed) == 2  # a new copy is not timed again
+    assert inference_unet(policy) is not unet and len(timed) == 1 + len(FLOAT32_GEMMS)  # not timed again
+    noise = torch.randn(2, 16, ACTION_DIM)
+    assert torch.isfinite(policy.predict_action_chunk(batch(), noise=noise)).all()
+
+
+def test_packing_needs_a_clear_gain_and_a_failing_gemm_is_skipped(monkeypatch, caplog):
+    monkeypatch.setattr(GemmInference, "PACK_MIN_WEIGHTS", 0)
+
+    def broken_pack(weight, rows):
+        raise RuntimeError("could not create a primitive")
+
+    def unused_product(rows, packed, weight, bias):
+        raise AssertionError("never reached: the pack failed")
+
+    def copying_pack(weight, rows):  # a "packed layout" that is a copy of the weight
+        return weight.clone()
+
+    def product(rows, packed, weight, bias):
+        return torch.nn.functional.linear(rows, packed, bias)
+
+    seconds = {None: 1.0, "close": 0.97, "broken": 0.1}
+    monkeypatch.setitem(PACKED_GEMMS, torch.float32, {
+        "close": PackedGemm(copying_pack, product), "broken": PackedGemm(broken_pack, unused_product),
+    })
+    timed = _timed_by_path(monkeypatch, lambda dtype, packing: seconds[packing])
+    policy = DP3Policy(config(DP3Config, inference_dtype="float32")).eval()
+    with caplog.at_level(logging.INFO, logger=cpu.__name__):
+        unet = inference_unet(policy)
+    assert timed == [(torch.float32, None), (torch.float32, "close")]  # "broken" raised while warming up
+    assert ("float32 with broken pre-packed weights fails on this CPU (could not create a primitive)"
+            in caplog.text)
+    # 0.97 s against 1.0 s is under MIN_PACKING_SPEEDUP: the plain product, one copy of the weights.
+    assert list(policy._inference_unets.paths.values()) == [(torch.float32, None)]
+    layers = [m for m in unet.modules() if isinstance(m, GemmInference)]
+    assert layers and all(m.packing is None and m._packed is None for m in layers)
     noise = torch.randn(2, 16, ACTION_DIM)
     assert torch.isfinite(policy.predict_action_chunk(batch(), noise=noise)).all()
 
 
 @pytest.mark.skipif(torch.bfloat16 not in PACKED_GEMMS, reason="no bf16 GEMM here")
-@pytest.mark.parametrize(("float32_s", "bfloat16_s", "chosen"), [
-    (1.0, 0.5, torch.bfloat16),  # 2x faster: bf16
-    (0.5, 1.0, torch.float32),  # slower: float32
-    (1.0, 0.8, torch.float32),  # 1.25x faster, under MIN_BF16_SPEEDUP: float32 stays
-])
-def test_auto_precision_takes_bf16_only_when_clearly_faster(float32_s, bfloat16_s, chosen, monkeypatch):
+@pytest.mark.parametrize("large", [True, False])
+def test_auto_precision_follows_the_unets_size_whatever_the_timing(large, monkeypatch, caplog):
     monkeypatch.setattr(cpu, "native_bf16_cpu", lambda: True)
-    seconds = {torch.float32: float32_s, torch.bfloat16: bfloat16_s}
-    timed = _timed_by_path(monkeypatch, lambda dtype, packed: seconds[dtype])
+    monkeypatch.setattr(GemmInference, "PACK_MIN_WEIGHTS", 0)  # time the tiny preset's packing too
     policy = DP3Policy(config(DP3Config, inference_dtype="auto")).eval()
-    unet = inference_unet(policy)
-    # The tiny preset's layers are too small to pack: one plain timing per precision.
-    assert timed == [(torch.float32, False), (torch.bfloat16, False)]
+    weight_bytes = sum(p.numel() * 4 for p in policy.model.unet.parameters())
+    monkeypatch.setattr(cpu, "BF16_MIN_WEIGHT_BYTES", weight_bytes - 1 if large else weight_bytes)
+    # Timed as if float32 were far faster: the precision is not a timing's outcome.
+    timed = _timed_by_path(monkeypatch, lambda dtype, packing: 0.1 if dtype == torch.float32 else 1.0)
+    with caplog.at_level(logging.INFO, logger=cpu.__name__):
+        unet = inference_unet(policy)
+    chosen = torch.bfloat16 if large else torch.float32
     assert {p.dtype for p in unet.parameters()} == {chosen}
-    assert list(policy._inference_unets.paths.values()) == [(chosen, False)]
+    assert timed and {dtype for dtype, _ in timed} == {chosen}  # only the chosen precision's GEMMs
+    assert f"auto: {'bfloat16' if large else 'float32'} for" in caplog.text
     noise = torch.randn(2, 16, ACTION_DIM)
     assert torch.isfinite(policy.predict_action_chunk(batch(), noise=noise)).all()
 
@@ -451,7 +509,7 @@ def test_nothing_is_timed_with_one_path(monkeypatch):
 
     monkeypatch.setattr(cpu, "fastest_call_s", fail)
     off = DP3Policy(config(DP3Config, inference_dtype="float32", cpu_packed_weights=False)).eval()
-    assert not any(m.pack_weights for m in inference_unet(off).modules() if isinstance(m, GemmInference))
+    assert not any(m.packing for m in inference_unet(off).modules() if isinstance(m, GemmInference))
     small = DP3Policy(config(DP3Config, inference_dtype="float32")).eval()  # no layer large enough to pack
     assert cpu.packable_layers(inference_unet(small)) == []
-    assert list(small._inference_unets.paths.values()) == [(torch.float32, False)]
+    assert list(small._inference_unets.paths.values()) == [(torch.float32, None)]

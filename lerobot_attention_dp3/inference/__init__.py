@@ -6,7 +6,7 @@ from LeRobot's stock ``DiffusionConditionalUnet1d`` layers. When the policy samp
 U-Net, rebuilt when the weights change, which this package may:
 
 - cast to bfloat16 (``inference_dtype``), halving the weight traffic that bounds CPU latency;
-- run its convolutions as unfold + GEMM with pre-packed MKL / oneDNN weights (:mod:`.gemm`:
+- run its convolutions as unfold + GEMM with pre-packed MKL or oneDNN weights (:mod:`.gemm`:
   ``fast_inference``, ``cpu_packed_weights``);
 - compute each residual block's FiLM conditioning once per chunk rather than once per DDIM step
   (:mod:`.film`);

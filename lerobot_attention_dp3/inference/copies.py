@@ -14,7 +14,7 @@ import torch
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalResidualBlock1d
 from torch import Tensor, nn
 
-from .cpu import candidate_dtypes, choose_path
+from .cpu import choose_packing, inference_dtype
 from .film import FiLMEncoder, FiLMScheduledUnet
 from .gemm import GemmInference, use_matmul_convs
 
@@ -69,7 +69,7 @@ def compile_for_inference(unet: nn.Module, example: tuple[Tensor, Tensor, Tensor
         ):
             module.cond_encoder = nn.Sequential(*module.cond_encoder)
         elif isinstance(module, GemmInference):
-            module.pack_weights = False
+            module.packing = None
     compiled = torch.compile(unet.forward, dynamic=False)
 
     def frozen_forward(*args, **kwargs):
@@ -95,11 +95,12 @@ class InferenceUnets:
 
     Args:
         config: the policy's config; each call reads its inference settings:
-            ``inference_dtype`` (``"auto"``: the faster of float32 and, on a CPU with bf16 units,
-            bfloat16; or ``"float32"``, ``"bfloat16"``), ``fast_inference`` (run the copy's convolutions
-            as GEMMs, :mod:`.gemm`, and its FiLM products once per run, :mod:`.film`; false: LeRobot's
-            stock layers), ``cpu_packed_weights`` (let the GEMM layers use pre-packed weights where
-            they time faster; the CPU choices are :func:`.cpu.choose_path`'s, made on the first call)
+            ``inference_dtype`` (``"auto"``: bfloat16 for a large U-Net on a CPU with bf16 units,
+            float32 otherwise, :func:`.cpu.inference_dtype`; or ``"float32"``, ``"bfloat16"``),
+            ``fast_inference`` (run the copy's convolutions as GEMMs, :mod:`.gemm`, and its FiLM products
+            once per run, :mod:`.film`; false: LeRobot's stock layers), ``cpu_packed_weights`` (let the
+            GEMM layers use the pre-packed GEMM that times fastest, :func:`.cpu.choose_packing`, on the
+            first call)
             and ``compile_model`` (compile the copy, :func:`compile_for_inference`; eager after one
             failure), and ``horizon`` and ``action_feature`` for the compile's example input.
 
@@ -113,9 +114,10 @@ class InferenceUnets:
         self.config = config
         self._cached: tuple[tuple, nn.Module] | None = None
         self.compile_failed = False
-        # The path (dtype, packed) each batch size samples with, timed once on its first copy; keyed on
-        # (batch size, device and the settings that decide it).
-        self.paths: dict[tuple, tuple[torch.dtype, bool]] = {}
+        # The path (dtype, packing) each batch size samples with: the precision, and the pre-packed GEMM's
+        # name or None for the plain product, timed once on its first copy; keyed on (batch size, device
+        # and the settings that decide it).
+        self.paths: dict[tuple, tuple[torch.dtype, str | None]] = {}
 
     def __deepcopy__(self, memo):
         copied = InferenceUnets(self.config)
@@ -133,28 +135,31 @@ class InferenceUnets:
         )
 
     def path(self, unet: nn.Module, timesteps: list[int], batch_size: int, global_cond_dim: int
-             ) -> tuple[torch.dtype, bool]:
-        """The ``(dtype, packed)`` a batch of ``batch_size`` samples with: the config's precision, or on a
-        CPU the fastest candidate timed on the first call (:func:`.cpu.choose_path`) and remembered."""
+             ) -> tuple[torch.dtype, str | None]:
+        """The ``(dtype, packing)`` a batch of ``batch_size`` samples with: the precision
+        :func:`.cpu.inference_dtype` gives, and on a CPU the pre-packed GEMM (or None, the plain product)
+        timed fastest on the first call (:func:`.cpu.choose_packing`), remembered."""
         c = self.config
         device = next(unet.parameters()).device
-        # A compiled copy packs its own weights (compile_for_inference): only the precision is timed.
+        # A compiled copy packs its own weights (compile_for_inference): nothing is timed for it.
         packing = c.cpu_packed_weights and not (c.compile_model and not self.compile_failed)
         key = (batch_size, device, c.inference_dtype, c.fast_inference, packing)
         if key in self.paths:
             return self.paths[key]
-        dtypes = candidate_dtypes(c.inference_dtype, device, c.fast_inference)
-        if device.type != "cpu" or not c.fast_inference:
-            choice = (dtypes[0], False)
+        weight_bytes = sum(p.numel() * 4 for p in unet.parameters())  # as float32
+        dtype, reason = inference_dtype(c.inference_dtype, device, c.fast_inference, weight_bytes)
+        choice = (dtype, None)
+        if device.type == "cpu" and c.fast_inference and packing:
+            copy_ = inference_copy(unet, dtype)
+            use_matmul_convs(copy_, None)
+            sample, timestep, global_cond = self._example(
+                dtype, device, timesteps, batch_size, global_cond_dim)
+            choice = (dtype, choose_packing(
+                dtype, copy_, lambda: copy_(sample, timestep, global_cond=global_cond), reason=reason,
+            ))
+            del copy_
         else:
-            def build(dtype):
-                copy_ = inference_copy(unet, dtype)
-                use_matmul_convs(copy_, False)
-                sample, timestep, global_cond = self._example(dtype, device, timesteps, batch_size,
-                                                              global_cond_dim)
-                return copy_, lambda: copy_(sample, timestep, global_cond=global_cond)
-
-            choice = choose_path(dtypes, build, packing)
+            logger.info("Inference precision (%s).", reason)
         self.paths[key] = choice
         return choice
 
@@ -168,16 +173,16 @@ class InferenceUnets:
         c = self.config
         device = next(unet.parameters()).device
         compile_unet = c.compile_model and not self.compile_failed
-        dtype, packed = self.path(unet, timesteps, batch_size, global_cond_dim)
+        dtype, packing = self.path(unet, timesteps, batch_size, global_cond_dim)
         if dtype == torch.float32 and not c.fast_inference and not compile_unet:
             return unet
-        settings = (dtype, packed, c.fast_inference, compile_unet, tuple(timesteps))
+        settings = (dtype, packing, c.fast_inference, compile_unet, tuple(timesteps))
         key = (settings, tuple((t.data_ptr(), t._version) for t in (*unet.parameters(), *unet.buffers())))
         if self._cached is None or self._cached[0] != key:
             self._cached = None  # free the stale copy first
             fast = inference_copy(unet, dtype)
             if c.fast_inference:
-                use_matmul_convs(fast, packed)
+                use_matmul_convs(fast, packing)
             if compile_unet:
                 example = self._example(dtype, device, timesteps, batch_size, global_cond_dim)
                 fast = compile_for_inference(fast, example)

@@ -1,17 +1,23 @@
-"""Which CPU inference path to take, decided by timing it on the CPU that runs it: precision and packing.
+"""Which CPU inference path to take: the precision by the CPU and the model's size, the matrix product by
+timing it on the CPU that runs it.
 
 Neither choice can be settled by one vendor's figures (BENCHMARKS.md): MKL's pre-packed float32 GEMM
-is 1.3-1.5x faster than the plain product on an Intel Xeon and slower than it on an AMD EPYC, and
-bfloat16 is 5x faster than float32 at DP3's U-Net on a CPU with bf16 units (the weights' traffic bounds
-it) but slower than float32 for the small presets (their weights sit in cache, and bf16 costs
-conversions). So the first chunk times the candidates (:func:`choose_path`) and keeps the fastest,
-logging every time:
+is 1.3-1.5x faster than the plain product on an Intel Xeon and no faster on an AMD EPYC, where
+oneDNN's pre-packed float32 GEMM is 2.5-2.9x faster than both. So:
 
-- precision: ``inference_dtype="auto"`` tries float32 and, on a CPU with native bf16 matrix
-  instructions (:func:`native_bf16_cpu`), bfloat16; on CUDA it is float32. ``"float32"`` and
-  ``"bfloat16"`` are taken as they are;
-- packing: with ``cpu_packed_weights`` on, each precision is timed with pre-packed weights and without,
-  where its layers are large enough to pack and this torch has the packed GEMM (:data:`.gemm.PACKED_GEMMS`).
+- precision (:func:`inference_dtype`): ``inference_dtype="auto"`` is bfloat16 on a CPU with native bf16
+  matrix instructions (:func:`native_bf16_cpu`) for a U-Net whose float32 weights exceed
+  :data:`BF16_MIN_WEIGHT_BYTES`, float32 otherwise (CUDA included). Reading the weights bounds a large
+  U-Net's call and bf16 halves that traffic (1.6-2x faster than the fastest float32 path at DP3's
+  U-Net, 1 GB), while a small U-Net's weights sit in cache and bf16 gains 0.8-1.4x there, which timing
+  noise could turn either way. The rule is fixed rather than timed because a change of precision moves
+  the actions (by up to 0.01 normalised): the same checkpoint on the same CPU samples the same way on
+  every run. ``"float32"`` and ``"bfloat16"`` are taken as they are;
+- packing (:func:`choose_packing`): with ``cpu_packed_weights`` on, the first chunk times a U-Net call
+  without pre-packed weights and with each pre-packed GEMM this torch has for the precision
+  (:data:`.gemm.PACKED_GEMMS`: MKL's and oneDNN's in float32, oneDNN's in bfloat16), where its layers
+  are large enough to pack, keeps the fastest and logs every time. Kernels of the same precision
+  give the same actions to rounding (1e-5), so timing noise cannot change what the arm does.
 """
 
 from __future__ import annotations
@@ -36,14 +42,15 @@ logger = logging.getLogger(__name__)
 # FEAT_BF16 (listed as "bf16" under "Features").
 _BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16", "bf16"})
 
-# Pre-packed weights are kept when they make the call this factor faster than the plain product: they
-# cost about the weights' size again in memory, and two timings on a busy CPU differ by a few per cent.
+# Pre-packed weights are kept when their fastest GEMM makes the call this factor faster than the plain
+# product: they cost about the weights' size again in memory, and two timings on a busy CPU differ by a
+# few per cent.
 MIN_PACKING_SPEEDUP = 1.05
-# bfloat16 replaces float32 only when its fastest path is this factor faster than float32's. A change of
-# precision moves the actions (by up to 0.01 normalised at DP3's U-Net), so it is made only where it pays
-# clearly and the same way on every run: bf16 was 4.5-5x faster at DP3's U-Net on an AMD EPYC with
-# AVX-512 BF16, and 1.0-1.4x at the small preset, where timing noise alone could flip a closer rule.
-MIN_BF16_SPEEDUP = 1.5
+# "auto" takes bfloat16 (on a CPU with bf16 units) for U-Nets with more float32 weights than this: far
+# beyond any CPU's cache, so reading them bounds the call. DP3's U-Net has 1.02 GB (bf16 1.6-2x faster
+# than float32's fastest path on an AMD EPYC), the small preset 22 MB (bf16 1.0-1.4x) and the tiny one
+# 1.4 MB (bf16 slower).
+BF16_MIN_WEIGHT_BYTES = 256 * 2**20
 
 
 def cpuinfo_has_bf16(cpuinfo: str) -> bool:
@@ -74,20 +81,30 @@ def native_bf16_cpu() -> bool:
     return False
 
 
-def candidate_dtypes(setting: str, device: torch.device, fast_inference: bool) -> list[torch.dtype]:
-    """The precisions :func:`choose_path` may pick from for the config's ``inference_dtype`` on
-    ``device``, the default first.
+def inference_dtype(setting: str, device: torch.device, fast_inference: bool, weight_bytes: int
+                    ) -> tuple[torch.dtype, str]:
+    """The precision to sample with for the config's ``inference_dtype`` on ``device``, for a U-Net of
+    ``weight_bytes`` bytes of float32 weights, and why (for the log).
 
-    ``"float32"`` and ``"bfloat16"`` are the one they name. ``"auto"`` is float32, plus bfloat16 on a CPU
-    with native bf16 instructions where this torch has oneDNN's bf16 GEMM and the plugin's GEMM layers
-    run (``fast_inference``; LeRobot's stock bf16 convolutions are slow on CPU). On CUDA it is float32.
+    ``"float32"`` and ``"bfloat16"`` are the one they name. ``"auto"`` is bfloat16 on a CPU with native
+    bf16 instructions where this torch has oneDNN's bf16 GEMM, the plugin's GEMM layers run
+    (``fast_inference``; LeRobot's stock bf16 convolutions are slow on CPU) and the U-Net is larger than
+    :data:`BF16_MIN_WEIGHT_BYTES`; float32 otherwise, and on CUDA.
     """
     if setting not in INFERENCE_DTYPES:
         raise ValueError(f"inference_dtype={setting!r}: use one of {', '.join(INFERENCE_DTYPES)}.")
     if setting != "auto":
-        return [getattr(torch, setting)]
-    bf16 = device.type == "cpu" and fast_inference and native_bf16_cpu() and torch.bfloat16 in PACKED_GEMMS
-    return [torch.float32, torch.bfloat16] if bf16 else [torch.float32]
+        return getattr(torch, setting), f"inference_dtype={setting}"
+    if device.type != "cpu":
+        return torch.float32, f"auto: float32 on {device.type}"
+    if not fast_inference:
+        return torch.float32, "auto: float32 with fast_inference=false"
+    if not (native_bf16_cpu() and torch.bfloat16 in PACKED_GEMMS):
+        return torch.float32, "auto: float32, no native bf16 GEMM on this CPU"
+    size = f"{weight_bytes / 2**20:.0f} MB of float32 U-Net weights"
+    if weight_bytes <= BF16_MIN_WEIGHT_BYTES:
+        return torch.float32, f"auto: float32 for {size} (bf16 from {BF16_MIN_WEIGHT_BYTES >> 20} MB)"
+    return torch.bfloat16, f"auto: bfloat16 for {size} on a CPU with native bf16 units"
 
 
 def packable_layers(unet: nn.Module) -> list[GemmInference]:
@@ -101,11 +118,12 @@ def packable_layers(unet: nn.Module) -> list[GemmInference]:
     ]
 
 
-def set_packing(layers: list[GemmInference], on: bool) -> None:
-    """Turn pre-packed weights on or off for ``layers``; off frees their packed copies."""
+def set_packing(layers: list[GemmInference], packing: str | None) -> None:
+    """Make ``layers`` use the pre-packed GEMM ``packing`` (a :data:`.gemm.PACKED_GEMMS` name), or the
+    plain product (None, which frees their packed copies)."""
     for layer in layers:
-        layer.pack_weights = on
-        if not on:
+        layer.packing = packing
+        if packing is None:
             layer._packed = None
 
 
@@ -122,53 +140,55 @@ def fastest_call_s(call: Callable[[], object], repeats: int = 3) -> float:
     return best
 
 
-def choose_path(
-    dtypes: list[torch.dtype],
-    build: Callable[[torch.dtype], tuple[nn.Module, Callable[[], object]]],
-    allow_packing: bool,
+def choose_packing(
+    dtype: torch.dtype,
+    unet: nn.Module,
+    call: Callable[[], object],
     repeats: int = 3,
-) -> tuple[torch.dtype, bool]:
-    """Time one U-Net call for each candidate path and return the fastest ``(dtype, packed)``.
+    reason: str = "",
+) -> str | None:
+    """Time one call of ``unet`` (an inference copy in ``dtype`` whose convolutions are GEMM layers,
+    called once by ``call`` on an example input) without pre-packed weights and with each pre-packed
+    GEMM of ``dtype`` (:data:`.gemm.PACKED_GEMMS`), and return the fastest GEMM's name, or None for the
+    plain product.
 
-    Args:
-        dtypes: precisions to try, float32 first (:func:`candidate_dtypes`).
-        build: makes, for a dtype, an inference copy whose convolutions are GEMM layers (packing off) and
-            a function that calls it once on an example input.
-        allow_packing: also time each copy with pre-packed weights (``cpu_packed_weights``).
-        repeats: timed calls per path (plus one warm-up).
-
-    Within a dtype, packing is kept when :data:`MIN_PACKING_SPEEDUP` times faster; a later dtype
-    (bfloat16) replaces the first only when its path is :data:`MIN_BF16_SPEEDUP` times faster. With one
-    dtype and nothing to pack, nothing is timed. Logs every time and the choice.
+    The fastest pre-packed GEMM is kept when :data:`MIN_PACKING_SPEEDUP` times faster than the plain
+    product. One that raises (a CPU its kernels do not support) is skipped with a warning. Where no
+    layer is large enough to pack, nothing is timed. Logs every time, the choice and ``reason`` (why
+    this precision). Leaves ``unet``'s layers unpacked.
     """
-    timings: dict[tuple[torch.dtype, bool], float] = {}
-    fastest: dict[torch.dtype, tuple[torch.dtype, bool]] = {}
-    for dtype in dtypes:
-        unet, call = build(dtype)
-        layers = packable_layers(unet) if allow_packing else []
-        if len(dtypes) == 1 and not layers:
-            return dtype, False
-        set_packing(layers, False)
-        timings[dtype, False] = fastest_call_s(call, repeats)
-        fastest[dtype] = (dtype, False)
-        if layers:
-            set_packing(layers, True)
-            timings[dtype, True] = fastest_call_s(call, repeats)
-            if timings[dtype, True] * MIN_PACKING_SPEEDUP <= timings[dtype, False]:
-                fastest[dtype] = (dtype, True)
-        del unet, call, layers
-    best = fastest[dtypes[0]]
-    for dtype in dtypes[1:]:
-        if timings[fastest[dtype]] * MIN_BF16_SPEEDUP <= timings[best]:
-            best = fastest[dtype]
+    layers = packable_layers(unet)
+    if not layers:
+        return None
+    set_packing(layers, None)
+    timings = {None: fastest_call_s(call, repeats)}
+    for packing in PACKED_GEMMS.get(dtype, {}):
+        set_packing(layers, packing)
+        try:
+            timings[packing] = fastest_call_s(call, repeats)
+        except RuntimeError as exc:
+            logger.warning("CPU inference: %s fails on this CPU (%s); not using it.",
+                           _name(dtype, packing), exc)
+        finally:
+            set_packing(layers, None)
+    packed = {name: seconds for name, seconds in timings.items() if name is not None}
+    best = min(packed, key=packed.get) if packed else None
+    if best is not None and packed[best] * MIN_PACKING_SPEEDUP > timings[None]:
+        best = None
     logger.info(
-        "CPU inference (%s): one U-Net call takes %s; using %s. --policy.inference_dtype=float32 or "
+        "CPU inference (%s; %s): one U-Net call takes %s; using %s. --policy.inference_dtype=float32 or "
         "bfloat16 fixes the precision, --policy.cpu_packed_weights=false turns packing off.",
-        platform.processor() or platform.machine(),
-        ", ".join(f"{_name(d, p)} {s * 1e3:.1f} ms" for (d, p), s in timings.items()), _name(*best),
+        platform.processor() or platform.machine(), reason,
+        ", ".join(f"{_name(dtype, p)} {s * 1e3:.1f} ms" for p, s in timings.items()), _name(dtype, best),
     )
     return best
 
 
-def _name(dtype: torch.dtype, packed: bool) -> str:
-    return f"{str(dtype).removeprefix('torch.')} {'with pre-packed weights' if packed else 'plain'}"
+def _name(dtype: torch.dtype, packing: str | None) -> str:
+    precision = str(dtype).removeprefix("torch.")
+    if packing is None:
+        return f"{precision} plain"
+    return f"{precision} with {_GEMM_NAMES.get(packing, packing)} pre-packed weights"
+
+
+_GEMM_NAMES = {"mkl": "MKL", "onednn": "oneDNN"}

@@ -4,67 +4,94 @@ Private torch operators used here (checked with torch 2.7-2.11, the versions ``p
 allows): ``torch.ops.mkl._mkl_reorder_linear_weight`` and ``torch.ops.mkl._mkl_linear`` (MKL's packed
 float32 GEMM, x86 wheels), ``torch.ops.mkldnn._reorder_linear_weight``,
 ``torch.ops.mkldnn._linear_pointwise`` and ``torch.ops.mkldnn._is_mkldnn_bf16_supported`` (oneDNN's packed
-bfloat16 GEMM), and ``Tensor._version`` (to notice in-place weight updates). Each operator is looked up
-with ``hasattr`` when this module is imported; where one is missing (ARM, macOS, a torch that renamed
-it) :data:`PACKED_GEMMS` lacks that dtype and the layers fall back to ``nn.functional.linear``, which is
-the same product without the packed weight.
+float32 and bfloat16 GEMMs), and ``Tensor._version`` (to notice in-place weight updates). Each operator
+is looked up with ``hasattr`` when this module is imported; where one is missing (ARM, macOS, a torch
+that renamed it) :data:`PACKED_GEMMS` lacks that entry and the layers fall back to
+``nn.functional.linear``, which is the same product without the packed weight.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import NamedTuple
+
 import torch
 from torch import Tensor, nn
 
+# oneDNN lays a packed weight out for the row count it is told. Laid out for fewer than 16 rows, a
+# float32 product measured up to 1.7x slower at the U-Net's 4 and 8 rows on an AMD EPYC (a 2048 x 10240
+# weight at 4 rows: 5.0 ms laid out for 4, 3.0 ms for 16), and bfloat16 no faster.
+ONEDNN_PACK_MIN_ROWS = 16
 
-def _mkl_packed_linear(rows: Tensor, packed: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+
+class PackedGemm(NamedTuple):
+    """A matrix product with a pre-packed weight: ``pack(weight (N, K), rows) -> packed`` once per weight
+    and row count, then ``product(rows (M, K), packed, weight, bias (N,) | None) -> (M, N)`` per call."""
+
+    pack: Callable[[Tensor, int], Tensor]
+    product: Callable[[Tensor, Tensor, Tensor, Tensor | None], Tensor]
+
+
+def _mkl_pack(weight: Tensor, rows: int) -> Tensor:
+    return torch.ops.mkl._mkl_reorder_linear_weight(weight, rows)
+
+
+def _mkl_product(rows: Tensor, packed: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
     return torch.ops.mkl._mkl_linear(rows.contiguous(), packed, weight, bias, rows.shape[0])
 
 
-def _onednn_packed_linear(rows: Tensor, packed: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+def _onednn_pack(weight: Tensor, rows: int) -> Tensor:
+    return torch.ops.mkldnn._reorder_linear_weight(weight, max(rows, ONEDNN_PACK_MIN_ROWS))
+
+
+def _onednn_product(rows: Tensor, packed: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
     return torch.ops.mkldnn._linear_pointwise(rows.contiguous(), packed, bias, "none", [], "")
 
 
-# Pre-packed GEMMs of this torch build, by dtype: ``(pack(weight, rows), product(rows, packed, weight,
-# bias))``. x86 wheels have MKL's (float32) and oneDNN's (bfloat16, where the CPU has bf16 support);
-# ARM and macOS builds have neither and use the plain product.
-PACKED_GEMMS = {}
+# The pre-packed GEMMs of this torch build: dtype -> {name: PackedGemm}. x86 wheels have MKL's and
+# oneDNN's float32 products and, where the CPU supports bf16, oneDNN's bfloat16 one; ARM and macOS
+# builds may have none and use the plain product. Which is fastest depends on the CPU: MKL's float32
+# product is 1.3-1.5x faster than the plain one on an Intel Xeon, while on an AMD EPYC it is no faster
+# and oneDNN's is 2.5x faster (BENCHMARKS.md), so the policy times them (:func:`.cpu.choose_packing`).
+PACKED_GEMMS: dict[torch.dtype, dict[str, PackedGemm]] = {}
+_ONEDNN = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_reorder_linear_weight")
 if torch.backends.mkl.is_available() and hasattr(torch.ops.mkl, "_mkl_reorder_linear_weight"):
-    PACKED_GEMMS[torch.float32] = (torch.ops.mkl._mkl_reorder_linear_weight, _mkl_packed_linear)
-if (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_reorder_linear_weight")
-        and getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)()):
-    PACKED_GEMMS[torch.bfloat16] = (torch.ops.mkldnn._reorder_linear_weight, _onednn_packed_linear)
+    PACKED_GEMMS.setdefault(torch.float32, {})["mkl"] = PackedGemm(_mkl_pack, _mkl_product)
+if _ONEDNN:
+    PACKED_GEMMS.setdefault(torch.float32, {})["onednn"] = PackedGemm(_onednn_pack, _onednn_product)
+if _ONEDNN and getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)():
+    PACKED_GEMMS[torch.bfloat16] = {"onednn": PackedGemm(_onednn_pack, _onednn_product)}
 
 
 class GemmInference:
     """Matrix product of the convolutions below, with a pre-packed weight for CPU inference.
 
     At batch 1 the U-Net's products are ``(4..16, K) x (K, N)`` with weights of up to 84 MB: PyTorch's
-    ``addmm`` repacks the whole weight on every call and streams it at about 13 GB/s on this project's
-    CPU, while MKL's pre-packed GEMM (what ``torch.compile`` uses on CPU) reaches about 19-21 GB/s; for
-    bfloat16 weights oneDNN's pre-packed product streams about 12 % faster than the plain one. The packed
-    copy is built on the first inference call, rebuilt whenever the weight changes (an optimiser step,
-    ``load_state_dict``, ``.to()``) or the row count does, and is never saved or deep-copied. It costs
-    memory (about the weight's size again), so ``pack_weights=False`` turns it off. Weights under
+    ``addmm`` repacks the whole weight on every call and streamed it at about 13 GB/s on an Intel Xeon
+    (7-9 GB/s on an AMD EPYC), while a pre-packed product reads it once in its own layout: MKL's
+    reached 19-21 GB/s on the Xeon, oneDNN's 17-28 GB/s in float32 and 18-39 GB/s in bfloat16 on the
+    EPYC. ``packing`` names the :data:`PACKED_GEMMS` entry of the weight's dtype to use (None: the
+    plain product). The packed copy is built on the first inference call, rebuilt whenever the weight
+    changes (an optimiser step, ``load_state_dict``, ``.to()``), the row count or ``packing`` does, and
+    is never saved or deep-copied. It costs memory (about the weight's size again). Weights under
     ``PACK_MIN_WEIGHTS`` elements (4 MB in float32, the size of this CPU's L2) are left alone: the small
     presets run from cache, where packing measured slower.
     """
 
     PACK_MIN_WEIGHTS = 2**20
-    pack_weights: bool = False
+    packing: str | None = None
     _packed: tuple[tuple, Tensor] | None = None
 
     def _matmul(self, rows: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
         """``rows (M, K) @ weight (N, K)^T + bias``: ``(M, N)``."""
-        gemm = PACKED_GEMMS.get(rows.dtype)
-        if not (self.pack_weights and gemm is not None and not torch.is_grad_enabled()
-                and weight.numel() >= self.PACK_MIN_WEIGHTS):
+        gemm = PACKED_GEMMS.get(rows.dtype, {}).get(self.packing)
+        if gemm is None or torch.is_grad_enabled() or weight.numel() < self.PACK_MIN_WEIGHTS:
             return nn.functional.linear(rows, weight, bias)
-        pack, product = gemm
-        key = (rows.shape[0], rows.dtype, self.weight.data_ptr(), self.weight._version)
+        key = (rows.shape[0], rows.dtype, self.packing, self.weight.data_ptr(), self.weight._version)
         if self._packed is None or self._packed[0] != key:
             self._packed = None  # free the stale copy before packing a new one
-            self._packed = (key, pack(weight.contiguous(), rows.shape[0]))
-        return product(rows, self._packed[1], weight, bias)
+            self._packed = (key, gemm.pack(weight.contiguous(), rows.shape[0]))
+        return gemm.product(rows, self._packed[1], weight, bias)
 
     def __getstate__(self):
         state = super().__getstate__()
@@ -122,8 +149,9 @@ class MatmulConvTranspose1d(GemmInference, nn.ConvTranspose1d):
         return out + self.bias[:, None] if self.bias is not None else out
 
 
-def use_matmul_convs(module: nn.Module, pack_weights: bool) -> None:
-    """Run every ``nn.Conv1d`` / ``nn.ConvTranspose1d`` below ``module`` in its GEMM form, in place.
+def use_matmul_convs(module: nn.Module, packing: str | None) -> None:
+    """Run every ``nn.Conv1d`` / ``nn.ConvTranspose1d`` below ``module`` in its GEMM form, in place, with
+    the pre-packed product ``packing`` (a :data:`PACKED_GEMMS` name; None: the plain product).
 
     Each layer's class changes to its subclass above; its parameters (and so the state dict) stay the
     same tensors, so a float32 inference copy made this way holds no second set of weights.
@@ -135,4 +163,4 @@ def use_matmul_convs(module: nn.Module, pack_weights: bool) -> None:
             layer.__class__ = MatmulConvTranspose1d
         else:
             continue
-        layer.pack_weights = pack_weights
+        layer.packing = packing

@@ -45,7 +45,9 @@ def main() -> None:
     start = time.perf_counter()
     policy.select_action(obs, noise=noise)  # builds the packed / bf16 / compiled copies
     first_s = time.perf_counter() - start
-    print(f"{args.dtype}{', compiled' if args.compile else ''}, {torch.get_num_threads()} threads; "
+    _, packing = next(iter(policy._inference_unets.paths.values()))
+    print(f"{args.dtype}{', compiled' if args.compile else ''}, {torch.get_num_threads()} threads, "
+          f"{packing or 'no'} pre-packed weights (chosen by timing); "
           f"first chunk (builds the packed, bf16 or compiled copies) {first_s:.1f} s")
     if not args.compile:
         replay(policy, obs, noise, args.repeats)

@@ -1,18 +1,20 @@
 """Policy latency and memory: dp3 vs attention_dp3 at the same U-Net, fp32 vs bf16, and the CPU floor.
 
-On CPU each precision runs with pre-packed weights (``float32-packed``, ``bfloat16-packed``: MKL and
-oneDNN, forced on) and with a single copy of the weights (``-single``: ``cpu_packed_weights=false``),
-and ``auto`` runs the defaults (``inference_dtype=auto``, packing chosen by timing on the first chunk):
-the lines at the end say which path it took and whether that was the fastest measured. ``--compile``
+On CPU each precision runs with each pre-packed GEMM this torch has for it, forced on
+(``float32-mkl``, ``float32-onednn``, ``bfloat16-onednn``), and with a single copy of the weights
+(``-single``: ``cpu_packed_weights=false``), and ``auto`` runs the defaults (``inference_dtype=auto``,
+precision and packing chosen by timing on the first chunk): the lines at the end say which path it
+took and whether that was the fastest measured. ``--compile``
 adds both dtypes with ``compile_model`` (``float32-compiled``, ``bfloat16-compiled``); their first call,
 which compiles, is printed apart.
 
 Each configuration runs in its own subprocess (clean peak-memory figures). For each it prints the median
 latency of a chunk-producing ``select_action`` call (batch 1, preprocessed observation, 10 DDIM steps),
 the fastest such call (less exposed to a shared machine's bursts of noise) and the process's peak
-resident memory. For the default U-Net it also measures this machine's memory
-read bandwidth and the floor it implies (fp32 weights streamed once per denoising step), and the action
-difference bf16 inference causes for the same noise.
+resident memory. On CPU each run also measures the memory read bandwidth right after its chunks, and
+for DP3's U-Net every path is set against the floor its own run's bandwidth implies (fp32 weights
+streamed once per denoising step; bf16 half the bytes). It also prints the action difference bf16
+inference causes for the same noise.
 
     python benchmarks/bench_policy.py [--presets dp3 small] [--device cuda] [--repeats 5] [--compile]
 """
@@ -29,6 +31,8 @@ import time
 
 import numpy as np
 import torch
+
+from lerobot_attention_dp3.inference.gemm import PACKED_GEMMS
 
 
 def read_bandwidth_gbs(size_mb: int = 1024, repeats: int = 5) -> float:
@@ -65,7 +69,9 @@ def measure(policy_type: str, preset: str, variant: str, device: str, repeats: i
 
     torch.manual_seed(0)
     dtype_name, _, path = variant.partition("-")
-    if path == "packed":  # the packed path wins the first chunk's timing whatever it measures
+    if path not in ("", "single", "compiled"):  # a pre-packed GEMM: the only one, and it wins the timing
+        dtype = getattr(torch, dtype_name)
+        PACKED_GEMMS[dtype] = {path: PACKED_GEMMS[dtype][path]}
         cpu.MIN_PACKING_SPEEDUP = 0.0
     policy = policy_cls(config(
         cfg_cls, unet_preset=preset, inference_dtype=dtype_name, num_points=1024, device=device,
@@ -91,20 +97,24 @@ def measure(policy_type: str, preset: str, variant: str, device: str, repeats: i
     peak = peak_rss_mb()
     if device == "cuda":
         peak = torch.cuda.max_memory_allocated() / 2**20
+    # This run's own read bandwidth, right after its chunks (and after its peak memory was read): on a
+    # shared machine it moved 28-61 GB/s within a day, so a floor measured once would not be this run's.
+    bandwidth = read_bandwidth_gbs() if device == "cpu" else float("nan")
     return {
         "policy": policy_type, "preset": preset, "dtype": variant, "device": device, "first_s": first,
         "params_m": sum(p.numel() for p in policy.model.parameters()) / 1e6,
         "latency_s": statistics.median(times), "fastest_s": min(times), "peak_mb": peak,
+        "bandwidth_gbs": bandwidth,
         "chunk": chunk.tolist(), "action": action.tolist(),
-        **dict(zip(("resolved_dtype", "packed"), _path_taken(policy), strict=True)),
+        **dict(zip(("resolved_dtype", "packing"), _path_taken(policy), strict=True)),
     }
 
 
-def _path_taken(policy) -> tuple[str, bool]:
-    """The (dtype, packed) the policy's batch-1 chunks ran with (see InferenceUnets.path)."""
+def _path_taken(policy) -> tuple[str, str | None]:
+    """The (dtype, packing) the policy's batch-1 chunks ran with (see InferenceUnets.path)."""
     paths = policy._inference_unets.paths
-    dtype, packed = next(iter(paths.values())) if paths else (torch.float32, False)
-    return str(dtype).removeprefix("torch."), packed
+    dtype, packing = next(iter(paths.values())) if paths else (torch.float32, None)
+    return str(dtype).removeprefix("torch."), packing
 
 
 def fastest_path(runs: dict, variants: list[str], policy_type: str, dtype: str) -> tuple[str, dict]:
@@ -136,7 +146,11 @@ def main() -> None:
     mem = "peak GPU MB" if args.device == "cuda" else "peak RSS MB"
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}")
     if args.device == "cpu":
-        variants = ["float32-packed", "float32-single", "bfloat16-packed", "bfloat16-single", "auto"]
+        variants = [
+            f"{name}-{path}" for dtype, name in ((torch.float32, "float32"), (torch.bfloat16, "bfloat16"))
+            for path in (*PACKED_GEMMS.get(dtype, {}), "single")
+        ]
+        variants.append("auto")
     else:
         variants = ["float32", "bfloat16", "auto"]
     if args.compile:
@@ -159,6 +173,12 @@ def main() -> None:
             r["peak_mb"] = statistics.median(x["peak_mb"] for x in results)
             r["fastest_s"] = min(x["fastest_s"] for x in results)
             r["first_s"] = statistics.median(x["first_s"] for x in results)
+            # Against the floor each run implies (fp32 weights streamed once per denoising step at the
+            # bandwidth measured right after it): the median over the rounds, and the fastest chunk's.
+            floors = [x["params_m"] * 1e6 * 4 / 1e9 * 10 / x["bandwidth_gbs"] for x in results]
+            r["floor_x"] = statistics.median(x["latency_s"] / f for x, f in zip(results, floors, strict=True))
+            r["fastest_floor_x"] = min(x["fastest_s"] / f for x, f in zip(results, floors, strict=True))
+            r["bandwidths"] = [x["bandwidth_gbs"] for x in results]
             runs[key] = r
             compiled = f"  first call (compiles) {r['first_s']:.1f} s" if key[1].endswith("-compiled") else ""
             print(f"{preset:6s} {key[0]:14s} {key[1]:17s} {r['params_m']:8.2f} M params  "
@@ -194,32 +214,36 @@ def main() -> None:
                       f"action difference max {diff.max():.4f}")
         if args.device == "cpu":
             for policy_type in ("dp3", "attention_dp3"):
-                for dtype in ("float32", "bfloat16"):
-                    packed = runs[policy_type, f"{dtype}-packed"]
-                    single = runs[policy_type, f"{dtype}-single"]
-                    print(f"{preset}: {policy_type} {dtype} packed weights {packed['latency_s']:.3f} s "
-                          f"vs single copy {single['latency_s']:.3f} s "
+                for variant in variants:
+                    dtype, _, path = variant.partition("-")
+                    if path in ("", "single", "compiled"):
+                        continue
+                    packed, single = runs[policy_type, variant], runs[policy_type, f"{dtype}-single"]
+                    print(f"{preset}: {policy_type} {dtype} {path} pre-packed weights "
+                          f"{packed['latency_s']:.3f} s vs single copy {single['latency_s']:.3f} s "
                           f"({single['latency_s'] / packed['latency_s']:.2f}x), "
                           f"{packed['peak_mb'] - single['peak_mb']:+.0f} MB peak memory")
         for policy_type in ("dp3", "attention_dp3"):
             auto = runs[policy_type, "auto"]
             best = min((v for v in variants if not v.endswith("-compiled") and v != "auto"),
                        key=lambda v: runs[policy_type, v]["latency_s"])
-            took = f"{auto['resolved_dtype']}, {'packed weights' if auto['packed'] else 'single copy'}"
+            took = f"{auto['resolved_dtype']}, " + (
+                f"{auto['packing']} pre-packed weights" if auto["packing"] else "single copy")
             print(f"{preset}: {policy_type} default path (auto) took {took}: {auto['latency_s']:.3f} s; "
                   f"fastest measured path {best} {runs[policy_type, best]['latency_s']:.3f} s "
                   f"({auto['latency_s'] / runs[policy_type, best]['latency_s']:.2f}x)")
         if preset == "dp3" and args.device == "cpu":
-            gbs = read_bandwidth_gbs()
             weights_gb = base["params_m"] * 1e6 * 4 / 1e9
-            floor = weights_gb / gbs * 10
-            print(f"read bandwidth {gbs:.1f} GB/s; fp32 weights {weights_gb:.2f} GB "
-                  f"-> floor {floor:.3f} s per 10-step chunk (bf16: {floor / 2:.3f} s)")
-            for dtype, dtype_floor in (("float32", floor), ("bfloat16", floor / 2)):
-                name, r = fastest("dp3", dtype)
-                print(f"dp3 {dtype}: fastest path {name} {r['latency_s']:.3f} s (fastest chunk "
-                      f"{r['fastest_s']:.3f}) = {r['latency_s'] / dtype_floor:.2f}x its floor "
-                      f"({r['fastest_s'] / dtype_floor:.2f}x)")
+            print(f"floor: fp32 weights {weights_gb:.2f} GB streamed once per denoising step, 10 steps, at "
+                  f"the read bandwidth each run measured right after its chunks (bf16: half the bytes)")
+            for dtype, share in (("float32", 1.0), ("bfloat16", 0.5)):
+                for name in [v for v in variants if v.startswith(dtype)] + ["auto"]:
+                    r = runs["dp3", name]
+                    if name == "auto" and r["resolved_dtype"] != dtype:
+                        continue
+                    print(f"dp3 {dtype} {name}: {r['latency_s']:.3f} s = {r['floor_x'] / share:.2f}x its "
+                          f"floor (fastest chunk {r['fastest_floor_x'] / share:.2f}x); bandwidth "
+                          f"{', '.join(f'{b:.1f}' for b in r['bandwidths'])} GB/s")
     print(f"(run at {time.strftime('%Y-%m-%d %H:%M')}, "
           f"max RSS of this parent {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024} MB)")
 

@@ -7,7 +7,10 @@ times 10 steps, is the part of a chunk that only faster matrix products can shor
 ``bench_policy.py``'s chunk time is everything else. ``--compile`` profiles a ``compile_model``
 chunk instead (its products run inside the compiled graph, so there is nothing to replay).
 
-    python benchmarks/bench_gemm.py [--dtype float32|bfloat16] [--repeats 7] [--compile]
+``--packing`` forces one pre-packed GEMM (``mkl``, ``onednn``) or none instead of the one timed fastest.
+
+    python benchmarks/bench_gemm.py [--dtype float32|bfloat16] [--packing auto|none|mkl|onednn]
+        [--repeats 7] [--compile]
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from bench_policy import read_bandwidth_gbs
 from test_modeling import ACTION_DIM, batch, config
 
 from lerobot_attention_dp3 import DP3Config, DP3Policy
-from lerobot_attention_dp3.inference import GemmInference
+from lerobot_attention_dp3.inference import PACKED_GEMMS, GemmInference, cpu
 
 GEMM_OPS = ("mkl::_mkl_linear", "mkldnn::_linear_pointwise", "aten::addmm", "aten::mm")
 
@@ -35,10 +38,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--packing", default="auto", choices=["auto", "none", "mkl", "onednn"],
+                        help="the pre-packed GEMM to use (auto: the one timed fastest on the first chunk)")
     parser.add_argument("--compile", action="store_true", help="profile a compile_model chunk, no replay")
     args = parser.parse_args()
+    if args.packing not in ("auto", "none"):  # the only candidate, and it wins the timing
+        dtype = getattr(torch, args.dtype)
+        if args.packing not in PACKED_GEMMS.get(dtype, {}):
+            parser.error(f"this torch has no {args.packing} {args.dtype} GEMM")
+        PACKED_GEMMS[dtype] = {args.packing: PACKED_GEMMS[dtype][args.packing]}
+        cpu.MIN_PACKING_SPEEDUP = 0.0
     policy = DP3Policy(config(
         DP3Config, unet_preset="dp3", inference_dtype=args.dtype, num_points=1024, compile_model=args.compile,
+        cpu_packed_weights=args.packing != "none",
     )).eval()
     obs = {k: v[:1, -1] for k, v in batch(b=1).items() if k != "action"}
     noise = torch.randn(1, 16, ACTION_DIM)
@@ -46,8 +58,9 @@ def main() -> None:
     policy.select_action(obs, noise=noise)  # builds the packed / bf16 / compiled copies
     first_s = time.perf_counter() - start
     _, packing = next(iter(policy._inference_unets.paths.values()))
+    how = "timed fastest" if args.packing == "auto" else "forced"
     print(f"{args.dtype}{', compiled' if args.compile else ''}, {torch.get_num_threads()} threads, "
-          f"{packing or 'no'} pre-packed weights (chosen by timing); "
+          f"{packing or 'no'} pre-packed weights ({how}); "
           f"first chunk (builds the packed, bf16 or compiled copies) {first_s:.1f} s")
     if not args.compile:
         replay(policy, obs, noise, args.repeats)

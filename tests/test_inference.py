@@ -503,6 +503,28 @@ def test_auto_precision_follows_the_unets_size_whatever_the_timing(large, monkey
     assert torch.isfinite(policy.predict_action_chunk(batch(), noise=noise)).all()
 
 
+@pytest.mark.skipif("mkl" not in PACKED_GEMMS.get(torch.float32, {}), reason="no MKL float32 GEMM here")
+@pytest.mark.parametrize("fastest", ["mkl", "onednn"])
+def test_compile_model_says_when_mkls_float32_gemm_is_slow_here(fastest, monkeypatch, caplog):
+    """A compiled float32 graph runs MKL's GEMM (inductor's choice): the path is timed once, its packing
+    left to the compiler, and a CPU where another GEMM times faster gets a warning naming the fix."""
+    if fastest not in PACKED_GEMMS[torch.float32]:
+        pytest.skip(f"no {fastest} float32 GEMM here")
+    monkeypatch.setattr(GemmInference, "PACK_MIN_WEIGHTS", 0)
+    timed = _timed_by_path(monkeypatch, lambda dtype, packing: 0.5 if packing == fastest else 1.0)
+    policy = DP3Policy(config(DP3Config, inference_dtype="float32", compile_model=True)).eval()
+    model = policy.model
+    with caplog.at_level(logging.INFO, logger="lerobot_attention_dp3.inference"):
+        path = policy._inference_unets.path(model.unet, model.sampling_timesteps(), 2, model.global_cond_dim)
+    assert path == (torch.float32, None)  # inductor packs the compiled copy's weights itself
+    assert (torch.float32, "mkl") in timed
+    warned = "compile_model: the compiled float32 U-Net runs MKL's pre-packed GEMM" in caplog.text
+    assert warned == (fastest != "mkl")
+    if warned:
+        assert "than float32 with oneDNN pre-packed weights" in caplog.text
+        assert "--policy.compile_model=false" in caplog.text
+
+
 def test_nothing_is_timed_with_one_path(monkeypatch):
     def fail(*args, **kwargs):
         raise AssertionError("timed")

@@ -14,9 +14,9 @@ import torch
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalResidualBlock1d
 from torch import Tensor, nn
 
-from .cpu import choose_packing, inference_dtype
+from .cpu import choose_packing, describe_path, inference_dtype
 from .film import FiLMEncoder, FiLMScheduledUnet
-from .gemm import GemmInference, use_matmul_convs
+from .gemm import PACKED_GEMMS, GemmInference, use_matmul_convs
 
 logger = logging.getLogger(__name__)
 
@@ -141,22 +141,35 @@ class InferenceUnets:
         timed fastest on the first call (:func:`.cpu.choose_packing`), remembered."""
         c = self.config
         device = next(unet.parameters()).device
-        # A compiled copy packs its own weights (compile_for_inference): nothing is timed for it.
-        packing = c.cpu_packed_weights and not (c.compile_model and not self.compile_failed)
+        # A compiled copy packs its own weights (compile_for_inference): its packing is not timed.
+        compiled = c.compile_model and not self.compile_failed
+        packing = c.cpu_packed_weights and not compiled
         key = (batch_size, device, c.inference_dtype, c.fast_inference, packing)
         if key in self.paths:
             return self.paths[key]
         weight_bytes = sum(p.numel() * 4 for p in unet.parameters())  # as float32
         dtype, reason = inference_dtype(c.inference_dtype, device, c.fast_inference, weight_bytes)
+        # Inductor packs a compiled float32 graph's weights for MKL's GEMM on x86, whatever the CPU: time
+        # it against the others once, so a CPU where it is slow says so.
+        check_compiled = compiled and dtype == torch.float32 and "mkl" in PACKED_GEMMS.get(dtype, {})
         choice = (dtype, None)
-        if device.type == "cpu" and c.fast_inference and packing:
+        if device.type == "cpu" and c.fast_inference and (packing or check_compiled):
             copy_ = inference_copy(unet, dtype)
             use_matmul_convs(copy_, None)
             sample, timestep, global_cond = self._example(
                 dtype, device, timesteps, batch_size, global_cond_dim)
-            choice = (dtype, choose_packing(
+            fastest = choose_packing(
                 dtype, copy_, lambda: copy_(sample, timestep, global_cond=global_cond), reason=reason,
-            ))
+            )
+            if packing:
+                choice = (dtype, fastest)
+            elif fastest not in (None, "mkl"):
+                logger.warning(
+                    "compile_model: the compiled float32 U-Net runs MKL's pre-packed GEMM (inductor's choice "
+                    "on x86), which timed slower on this CPU than %s (above); sampling eagerly "
+                    "(--policy.compile_model=false) or in bfloat16 is faster here.",
+                    describe_path(dtype, fastest),
+                )
             del copy_
         else:
             logger.info("Inference precision (%s).", reason)

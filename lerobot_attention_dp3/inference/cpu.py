@@ -168,7 +168,7 @@ def choose_packing(
             timings[packing] = fastest_call_s(call, repeats)
         except RuntimeError as exc:
             logger.warning("CPU inference: %s fails on this CPU (%s); not using it.",
-                           _name(dtype, packing), exc)
+                           describe_path(dtype, packing), exc)
         finally:
             set_packing(layers, None)
     packed = {name: seconds for name, seconds in timings.items() if name is not None}
@@ -179,12 +179,14 @@ def choose_packing(
         "CPU inference (%s; %s): one U-Net call takes %s; using %s. --policy.inference_dtype=float32 or "
         "bfloat16 fixes the precision, --policy.cpu_packed_weights=false turns packing off.",
         platform.processor() or platform.machine(), reason,
-        ", ".join(f"{_name(dtype, p)} {s * 1e3:.1f} ms" for p, s in timings.items()), _name(dtype, best),
+        ", ".join(f"{describe_path(dtype, p)} {s * 1e3:.1f} ms" for p, s in timings.items()),
+        describe_path(dtype, best),
     )
     return best
 
 
-def _name(dtype: torch.dtype, packing: str | None) -> str:
+def describe_path(dtype: torch.dtype, packing: str | None) -> str:
+    """``"float32 plain"``, ``"bfloat16 with oneDNN pre-packed weights"``, ...: a path's name in the logs."""
     precision = str(dtype).removeprefix("torch.")
     if packing is None:
         return f"{precision} plain"

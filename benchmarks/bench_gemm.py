@@ -81,6 +81,10 @@ def main() -> None:
     print(f"one chunk under torch.profiler: {sum(e.count for e in events)} PyTorch calls "
           f"(views and allocations included), {sum(e.count for e in gemms)} of them matrix products; "
           f"{gemm_ms:.0f} ms of the {profiled_ms:.0f} ms profiled are in the matrix products")
+    rest = sorted((e for e in events if e.key not in GEMM_OPS),
+                  key=lambda e: e.self_cpu_time_total, reverse=True)
+    print("the rest, by self time: " + ", ".join(
+        f"{e.key} {e.self_cpu_time_total / 1e3:.1f} ms (x{e.count})" for e in rest[:6]))
     print(f"read bandwidth {read_bandwidth_gbs():.1f} GB/s (torch reduction over 1 GB)")
     print(f"(run at {time.strftime('%Y-%m-%d %H:%M')})")
 

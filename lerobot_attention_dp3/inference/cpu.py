@@ -2,8 +2,9 @@
 timing it on the CPU that runs it.
 
 Neither choice can be settled by one vendor's figures (BENCHMARKS.md): MKL's pre-packed float32 GEMM
-is 1.3-1.5x faster than the plain product on an Intel Xeon and no faster on an AMD EPYC, where
-oneDNN's pre-packed float32 GEMM is 2.5-2.9x faster than both. So:
+is 1.3-1.5x faster than the plain product on an Intel Xeon and slower than it on an AMD EPYC, where
+oneDNN's pre-packed float32 GEMM is 2.4-2.7x faster than the plain product and 2.8-3.2x faster than
+MKL's. So:
 
 - precision (:func:`inference_dtype`): ``inference_dtype="auto"`` is bfloat16 on a CPU with native bf16
   matrix instructions (:func:`native_bf16_cpu`) for a U-Net whose float32 weights exceed

@@ -51,8 +51,8 @@ def _onednn_product(rows: Tensor, packed: Tensor, weight: Tensor, bias: Tensor |
 # The pre-packed GEMMs of this torch build: dtype -> {name: PackedGemm}. x86 wheels have MKL's and
 # oneDNN's float32 products and, where the CPU supports bf16, oneDNN's bfloat16 one; ARM and macOS
 # builds may have none and use the plain product. Which is fastest depends on the CPU: MKL's float32
-# product is 1.3-1.5x faster than the plain one on an Intel Xeon, while on an AMD EPYC it is no faster
-# and oneDNN's is 2.5x faster (BENCHMARKS.md), so the policy times them (:func:`.cpu.choose_packing`).
+# product is 1.3-1.5x faster than the plain one on an Intel Xeon, while on an AMD EPYC it is slower
+# and oneDNN's is 2.4-2.7x faster (BENCHMARKS.md), so the policy times them (:func:`.cpu.choose_packing`).
 PACKED_GEMMS: dict[torch.dtype, dict[str, PackedGemm]] = {}
 _ONEDNN = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_reorder_linear_weight")
 if torch.backends.mkl.is_available() and hasattr(torch.ops.mkl, "_mkl_reorder_linear_weight"):
@@ -69,7 +69,7 @@ class GemmInference:
     At batch 1 the U-Net's products are ``(4..16, K) x (K, N)`` with weights of up to 84 MB: PyTorch's
     ``addmm`` repacks the whole weight on every call and streamed it at about 13 GB/s on an Intel Xeon
     (7-9 GB/s on an AMD EPYC), while a pre-packed product reads it once in its own layout: MKL's
-    reached 19-21 GB/s on the Xeon, oneDNN's 17-28 GB/s in float32 and 18-39 GB/s in bfloat16 on the
+    reached 19-21 GB/s on the Xeon, oneDNN's 17-31 GB/s in float32 and 18-39 GB/s in bfloat16 on the
     EPYC. ``packing`` names the :data:`PACKED_GEMMS` entry of the weight's dtype to use (None: the
     plain product). The packed copy is built on the first inference call, rebuilt whenever the weight
     changes (an optimiser step, ``load_state_dict``, ``.to()``), the row count or ``packing`` does, and

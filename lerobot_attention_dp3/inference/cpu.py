@@ -10,7 +10,7 @@ MKL's. So:
   matrix instructions (:func:`native_bf16_cpu`) for a U-Net whose float32 weights exceed
   :data:`BF16_MIN_WEIGHT_BYTES`, float32 otherwise (CUDA included). Reading the weights bounds a large
   U-Net's call and bf16 halves that traffic (1.6-2x faster than the fastest float32 path at DP3's
-  U-Net, 1 GB), while a small U-Net's weights sit in cache and bf16 gains 0.8-1.4x there, which timing
+  U-Net, 1 GB), while a small U-Net's weights sit in cache and bf16 gains 0.7-1.4x there, which timing
   noise could turn either way. The rule is fixed rather than timed because a change of precision moves
   the actions (by up to 0.01 normalised): the same checkpoint on the same CPU samples the same way on
   every run. ``"float32"`` and ``"bfloat16"`` are taken as they are;
@@ -49,7 +49,7 @@ _BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16", "bf16"})
 MIN_PACKING_SPEEDUP = 1.05
 # "auto" takes bfloat16 (on a CPU with bf16 units) for U-Nets with more float32 weights than this: far
 # beyond any CPU's cache, so reading them bounds the call. DP3's U-Net has 1.02 GB (bf16 1.6-2x faster
-# than float32's fastest path on an AMD EPYC), the small preset 22 MB (bf16 1.0-1.4x) and the tiny one
+# than float32's fastest path on an AMD EPYC), the small preset 22 MB (bf16 0.7-1.4x) and the tiny one
 # 1.4 MB (bf16 slower).
 BF16_MIN_WEIGHT_BYTES = 256 * 2**20
 

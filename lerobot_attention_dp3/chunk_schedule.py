@@ -30,7 +30,8 @@ class ChunkSchedule:
     whether the pipeline's safety steps hold the arm on this tick (a perception fault, a lost or frozen
     frame, a non-finite state). A chunk planned before or during a hold was planned for where the arm
     no longer is, or from an observation that failed, so the policy drops the rest of it on the first
-    tick after the hold and plans again.
+    tick after the hold and plans again; under real-time chunking, where the arm held through a whole
+    chunk, the next chunk does not follow that chunk's leftover actions.
     """
 
     next_read: bool | None = None

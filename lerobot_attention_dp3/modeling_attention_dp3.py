@@ -617,7 +617,11 @@ class DP3Policy(PreTrainedPolicy):
         sampler keeps the new chunk's first ``inference_delay`` actions on them and blends toward them
         up to ``rtc_config.execution_horizon`` with its ``prefix_attention_schedule``
         (:func:`rtc_guidance_strength`). Trailing all-zero rows are the engine's padding and are not
-        followed. Without a leftover the sampling is the unguided one.
+        followed. Without a leftover the sampling is the unguided one. The engine's leftover is this
+        policy's own actions, before the postprocessor: when the safety steps held the arm through the
+        previous chunk (its observation failed, :class:`~.chunk_schedule.ChunkSchedule` ``holding``), the
+        arm never executed them, so the chunk after a held one is sampled unguided, from the current
+        observation.
         """
         rtc = inference_delay is not None or prev_chunk_left_over is not None
         if not rtc and any(len(self._queues[k]) for k in self._observation_keys):
@@ -638,9 +642,14 @@ class DP3Policy(PreTrainedPolicy):
                 )
                 self._warned_rtc_frames = True
             chunk = self.config.horizon - self.config.n_obs_steps + 1
+            schedule = chunk_schedule(self.config.camera)
+            if self._held and prev_chunk_left_over is not None:
+                logger.info("Real-time chunking: the arm held through the last chunk, so this one does not "
+                            "follow that chunk's leftover actions.")
+                prev_chunk_left_over = None
+            self._held = schedule.holding  # this chunk's observation: the safety steps hold it if True
             guidance = self._rtc_guidance(prev_chunk_left_over, inference_delay or 0, batch_size, chunk)
             actions = model.generate_actions(batch, noise=noise, unet=unet, n_actions=chunk, **guidance)
-            schedule = chunk_schedule(self.config.camera)
             schedule.next_read, schedule.ticks_per_call = True, max(1, inference_delay or 0)
         else:
             actions = model.generate_actions(batch, noise=noise, unet=unet)

@@ -8,6 +8,7 @@ from lerobot.rollout.inference.rtc import supports_rtc_inference
 from torch import nn
 
 from lerobot_attention_dp3 import AttentionDP3Policy, DP3Config, DP3Policy
+from lerobot_attention_dp3.chunk_schedule import chunk_schedule
 from lerobot_attention_dp3.modeling_attention_dp3 import rtc_guidance_strength
 from tests.test_modeling import ACTION_DIM, batch, config
 
@@ -110,6 +111,35 @@ def test_guided_chunk_keeps_the_committed_actions():
     p.config.rtc_config = RTCConfig(max_guidance_weight=100.0)
     held = p.predict_action_chunk(obs, noise=noise, inference_delay=3, prev_chunk_left_over=left)
     assert float((held[0, :3] - left[:3]).abs().max()) < 0.01
+
+
+def test_the_chunk_after_a_held_one_does_not_follow_its_leftover():
+    """The engine's leftover is the policy's own actions; the arm held instead of executing a chunk whose
+    observation failed, so the next chunk samples as if nothing were left over, and guidance returns
+    with the chunk after that."""
+    p = policy(n_obs_steps=1)
+    p._unet_for_inference = lambda model, batch_size: IdentityDenoiser()
+    obs = observation()
+    noise = torch.randn(1, HORIZON, ACTION_DIM, generator=torch.Generator().manual_seed(0))
+    left = torch.linspace(-0.5, 0.5, 10)[:, None].expand(10, ACTION_DIM).contiguous()
+    free = p.predict_action_chunk(obs, noise=noise, inference_delay=3, prev_chunk_left_over=None)
+    guided = p.predict_action_chunk(obs, noise=noise, inference_delay=3, prev_chunk_left_over=left)
+    schedule = chunk_schedule(p.config.camera)
+    schedule.holding = True  # the observation step flagged this chunk's observation: the arm holds
+    held = p.predict_action_chunk(obs, noise=noise, inference_delay=3, prev_chunk_left_over=left)
+    assert torch.equal(held, guided)  # its own leftover was executed: it still follows it
+    schedule.holding = False
+    after_hold = p.predict_action_chunk(obs, noise=noise, inference_delay=3, prev_chunk_left_over=left)
+    assert torch.equal(after_hold, free)
+    again = p.predict_action_chunk(obs, noise=noise, inference_delay=3, prev_chunk_left_over=left)
+    assert torch.equal(again, guided)
+    assert float((guided[0, :3] - left[:3]).abs().max()) < 0.1  # the committed steps follow the leftover
+    assert float((free[0, :3] - left[:3]).abs().amax(dim=-1).min()) > 0.4  # unguided, they do not
+    schedule.holding = True
+    p.predict_action_chunk(obs, noise=noise, inference_delay=3, prev_chunk_left_over=left)
+    p.reset()  # a new episode forgets the hold
+    assert torch.equal(p.predict_action_chunk(obs, noise=noise, inference_delay=3, prev_chunk_left_over=left),
+                       guided)
 
 
 def test_epsilon_models_are_pulled_in_x0():

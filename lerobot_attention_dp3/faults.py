@@ -142,4 +142,9 @@ class StaleInput:
         """The input is good again at ``tick``."""
         if self.since is not None:
             logger.warning("The %s recovered after %.2f s.", self.what, (tick - self.since) / self.fps)
+        self.clear()
+
+    def clear(self) -> None:
+        """Forget a failure in progress without calling it a recovery (a new episode; ticks restart at 0).
+        The counters are kept."""
         self.since, self.reason, self._holding = None, None, False

@@ -549,7 +549,7 @@ class AttentionDP3ObservationProcessorStep(PointCloudSettings, ObservationProces
         self._target_before: dict[int, Tensor] = {}
         self._tick = 0
         self._empty_reason: str | None = None
-        self.cloud_fault.recover(0)
+        self.cloud_fault.clear()
         chunk_schedule(self.camera).reset()
 
 
@@ -631,7 +631,7 @@ class AttentionDP3SegmentationProcessorStep(MaskSettings, ObservationProcessorSt
         self._mask: Tensor | None = None
         self._reused: Tensor | None = None
         self._good: Tensor | None = None
-        self.mask_fault.recover(0)
+        self.mask_fault.clear()
         if self._segmenter is not None:
             self._segmenter.reset()  # a tracking segmenter detects again in a new episode
         chunk_schedule(self.camera).reset()  # a new episode: the policy speaks again after its first call

@@ -183,3 +183,24 @@ def test_a_hold_logs_one_line_when_it_starts_and_one_when_it_ends(caplog):
         "Holding the arm: non-finite 'observation.state': [[nan, 0.0]].",
         "The observation is good again after 1 held tick; the arm moves on.",
     ]
+
+
+def test_a_new_episode_forgets_a_failure_without_calling_it_a_recovery(caplog):
+    """Ticks restart at 0 in a new episode: clearing a failure in progress logs nothing (a recovery
+    would report minus the failure's start, "-8.90 s"), and the next failure counts from its own tick."""
+    from lerobot_attention_dp3.faults import StaleInput
+
+    fault = StaleInput(what="target mask", check="the prompt", max_ticks=2, fps=10)
+    with caplog.at_level("WARNING", logger="lerobot_attention_dp3.faults"):
+        assert fault.fail(89, "nothing found")
+        fault.clear()  # the episode ended while the mask was failing
+        assert not fault.failing and fault.age(3) == 0
+        assert fault.fail(3, "nothing found") and fault.fail(4, "nothing found")
+        assert not fault.fail(5, "nothing found")  # age 3 ticks > max_ticks: the arm holds
+        fault.recover(7)
+    assert [r.getMessage() for r in caplog.records] == [
+        "The target mask failed (nothing found); the last good one may stand in for 0.20 s.",
+        "The target mask failed (nothing found); the last good one may stand in for 0.20 s.",
+        "The target mask recovered after 0.40 s.",
+    ]
+    assert (fault.faults, fault.reused) == (2, 3)

@@ -8,7 +8,11 @@ and inside chunks, and under RTC how far a new chunk's first ``d`` actions stray
 
     MUJOCO_GL=egl python benchmarks/bench_rtc_sim.py --checkpoint OUT/checkpoints/last/pretrained_model \\
         [--delays 0 2 4 8] [--executions sync rtc] [--episodes 20] [--levels 0] [--n-action-steps 4] \\
-        [--execution-horizon 10] [--max-guidance-weight 10] [--queue-threshold Q] [--out rtc_sim.json]
+        [--execution-horizon 10] [--max-guidance-weight 10] [--queue-threshold Q] [--mask-dropout P]
+        [--out rtc_sim.json]
+
+``--mask-dropout P`` empties the target mask in a share ``P`` of the segmentation calls (the
+evaluation's missed masks), so that some chunks are held: their count is printed under RTC.
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ def main() -> None:
         help="the RTC engine's --inference.queue_threshold (default: chunk - n_action_steps, so RTC re-plans "
         "as often as sync; LeRobot's 30 re-plans as soon as each chunk lands)",
     )
+    parser.add_argument("--mask-dropout", type=float, default=0.0, help="probability of an empty target mask")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args()
     # The RTC queue warns at every episode start that the first chunk's delay found nothing executed.
@@ -61,7 +66,8 @@ def main() -> None:
                                      max_guidance_weight=args.max_guidance_weight),
             )
             start = time.perf_counter()
-            result = evaluate(runner, levels=args.levels, episodes_per_level=args.episodes, progress=False)
+            result = evaluate(runner, levels=args.levels, episodes_per_level=args.episodes, progress=False,
+                              mask_dropout_p=args.mask_dropout)
             row = {
                 **runner.counters(),
                 "successes": {r.level: r.successes for r in result.levels},
@@ -74,13 +80,15 @@ def main() -> None:
                 + ", ".join(f"{k} distractors {v}/{args.episodes}" for k, v in row["successes"].items())
                 + f"; idle {row['idle_share']:.1%} of {row['ticks']} ticks; largest joint jump "
                 f"{row['boundary_jump']:.1f} at chunk boundaries, {row['within_jump']:.1f} within chunks"
-                + (f"; prefix error {row['prefix_error']:.3f}" if execution == "rtc" else "")
+                + (f"; prefix error {row['prefix_error']:.3f}; {row['held_chunks']} chunks held"
+                   if execution == "rtc" else "")
                 + f" ({row['wall_s']:.0f} s)",
                 flush=True,
             )
     meta = {
         "checkpoint": str(args.checkpoint), "max_guidance_weight": args.max_guidance_weight,
         "execution_horizon": args.execution_horizon, "queue_threshold": threshold,
+        "mask_dropout": args.mask_dropout,
         "machine": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d"),
         "rows": rows,
     }

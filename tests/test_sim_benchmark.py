@@ -144,6 +144,14 @@ def test_miniature_benchmark_writes_json_table_and_plot(tmp_path):
         counters = delayed.counters()
         assert (counters["ticks"], counters["idle_ticks"]) == (12, idle), execution
         assert 0 <= counters["boundary_jump"] < 360 and 0 <= counters["within_jump"] < 360
+    # Every mask missed under real-time chunking: every chunk is held, so the arm stays where it started,
+    # and no chunk is scored against a held chunk's leftover, which the arm never executed.
+    delayed = DelayedArmPolicy(checkpoint, execution="rtc", inference_delay=2, queue_threshold=12)
+    evaluate(delayed, levels=[0], episodes_per_level=1, camera=RGBDCameraConfig(width=160, height=120),
+             max_episode_steps=12, mask_dropout_p=1.0, progress=False)
+    counters = delayed.counters()
+    assert counters["held_chunks"] >= 2 and counters["prefix_error"] == 0.0
+    assert counters["boundary_jump"] < 0.5 and counters["within_jump"] < 0.5
     # An output folder recorded with other settings is refused before anything trains on it.
     with pytest.raises(SystemExit, match="holds 2 demonstrations but --episodes is 30"):
         main(["--output", str(out), "--quick"])

@@ -18,10 +18,11 @@ as if every chunk took ``d`` control ticks to compute (a fixed delay, so episode
 Counters over the episodes run so far: ``idle_ticks`` and ``ticks``, and the largest change of a body
 joint (degrees; the gripper, which the demonstrations open and close in one step, is left out) between
 consecutive commands, at the first command of each chunk (``boundary_jump``) and inside chunks
-(``within_jump``), leaving out the first command of an episode (the move out of the start pose, the same
-under every engine); under ``rtc`` also ``prefix_error``, the largest difference (normalised action
-units, [-1, 1]) between a new chunk's first ``d`` actions and the leftover ones the arm executes
-meanwhile.
+(``within_jump``), leaving out the move out of the start pose (the first command of an episode that is
+not a hold, the same under every engine); under ``rtc`` also ``prefix_error``, the largest difference
+(normalised action units, [-1, 1]) between a new chunk's first ``d`` actions and the leftover ones the
+arm executes meanwhile (left out after a held chunk, whose leftover the arm does not execute), and
+``held_chunks``, the chunks the safety steps held because their observation failed.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from lerobot.policies.rtc import ActionQueue
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.rollout.inference.rtc import _normalize_prev_actions_length
 
+from lerobot_attention_dp3.chunk_schedule import chunk_schedule
 from lerobot_attention_dp3.sim.evaluate import SimulatedArmPolicy
 
 EXECUTIONS = ("sync", "rtc")
@@ -67,6 +69,7 @@ class DelayedArmPolicy(SimulatedArmPolicy):
         self.queue_threshold = int(queue_threshold)
         self.idle_ticks = self.ticks = 0
         self.boundary_jump = self.within_jump = self.prefix_error = 0.0
+        self.held_chunks = 0
 
     def _load(self, env, calibration: dict) -> None:
         super()._load(env, calibration)
@@ -76,14 +79,16 @@ class DelayedArmPolicy(SimulatedArmPolicy):
         super().reset(env)
         self._tick = 0
         self._last_command: np.ndarray | None = None
-        self._commanded = False  # whether the policy has sent a command yet this episode
+        self._commanded = False  # whether the arm has moved out of its start pose yet this episode
+        self._executing_held = False  # whether the commands now executed are a hold (safety steps)
         self._chunk_start = False
         # sync: the chunk's first action, held back until the delay has passed
-        self._held_back: np.ndarray | None = None
+        self._held_back: tuple[np.ndarray, bool] | None = None  # ... and whether it is a hold
         self._wait = 0
         # rtc: the engine's queue and the inference in flight (chunk, processed, ready tick, index before)
         self._queue = ActionQueue(self.rtc_config)
-        self._in_flight: tuple[torch.Tensor, torch.Tensor, int, int] | None = None
+        # rtc: ... and whether the safety steps held that chunk
+        self._in_flight: tuple[torch.Tensor, torch.Tensor, int, int, bool] | None = None
 
     def needs_observation(self, step: int) -> bool:
         if self.execution == "rtc":  # the engine preprocesses only the observations it samples from
@@ -106,7 +111,7 @@ class DelayedArmPolicy(SimulatedArmPolicy):
                     self.boundary_jump = max(self.boundary_jump, jump)
                 else:
                     self.within_jump = max(self.within_jump, jump)
-            self._commanded = True
+            self._commanded = self._commanded or not self._executing_held
         self._chunk_start = False
         self.ticks += 1
         self._tick += 1
@@ -118,16 +123,17 @@ class DelayedArmPolicy(SimulatedArmPolicy):
             self._wait -= 1
             if self._wait > 0:
                 return None
-            action, self._held_back = self._held_back, None
+            (action, self._executing_held), self._held_back = self._held_back, None
             self._chunk_start = True
             return action
         new_chunk = len(self.policy._queues["action"]) == 0
         action = self.postprocessor(self.policy.select_action(self.preprocessor(dict(observation))))
         action = action.squeeze(0).float().cpu().numpy()
+        held = chunk_schedule(self.policy.config.camera).holding
         if new_chunk and self.delay > 0:
-            self._held_back, self._wait = action, self.delay
+            self._held_back, self._wait = (action, held), self.delay
             return None
-        self._chunk_start = new_chunk
+        self._chunk_start, self._executing_held = new_chunk, held
         return action
 
     def _starts_inference(self, tick: int) -> bool:
@@ -135,7 +141,7 @@ class DelayedArmPolicy(SimulatedArmPolicy):
         and at most ``queue_threshold`` actions queued."""
         if self._in_flight is None:
             return self._queue.qsize() <= self.queue_threshold
-        chunk, _, ready, _ = self._in_flight
+        chunk, _, ready, _, _ = self._in_flight
         return ready <= tick and len(chunk) - min(self.delay, len(chunk)) <= self.queue_threshold
 
     def _rtc_tick(self, observation: dict[str, Any]) -> np.ndarray | None:
@@ -153,20 +159,26 @@ class DelayedArmPolicy(SimulatedArmPolicy):
         left_over = self._queue.get_left_over()
         if left_over is not None:  # padded or cut to the execution horizon by the engine's own function
             left_over = _normalize_prev_actions_length(left_over, self.rtc_config.execution_horizon)
+        schedule = chunk_schedule(self.policy.config.camera)
+        after_hold = schedule.holding  # the last chunk's observation failed: the arm held through it
         batch = self.preprocessor(dict(observation))
+        self.held_chunks += int(schedule.holding)
         chunk = self.policy.predict_action_chunk(
             batch, inference_delay=self.delay, prev_chunk_left_over=left_over
         )
-        committed = 0 if left_over is None else min(self.delay, len(self._queue.get_left_over()))
+        committed = 0
+        if left_over is not None and not after_hold:
+            committed = min(self.delay, len(self._queue.get_left_over()))
         if committed:  # how closely the new chunk keeps the actions the arm executes meanwhile
             error = float((chunk[0, :committed] - left_over[:committed].to(chunk)).abs().max())
             self.prefix_error = max(self.prefix_error, error)
         processed = self.postprocessor(chunk).squeeze(0)
         index = self._queue.get_action_index()
-        self._in_flight = (chunk.squeeze(0).clone(), processed, self._tick + self.delay, index)
+        ready = self._tick + self.delay
+        self._in_flight = (chunk.squeeze(0).clone(), processed, ready, index, schedule.holding)
 
     def _merge(self) -> None:
-        chunk, processed, _, index = self._in_flight
+        chunk, processed, _, index, self._executing_held = self._in_flight
         self._queue.merge(chunk, processed, self.delay, index)
         self._in_flight = None
         self._chunk_start = True
@@ -183,4 +195,5 @@ class DelayedArmPolicy(SimulatedArmPolicy):
             "boundary_jump": self.boundary_jump,
             "within_jump": self.within_jump,
             "prefix_error": self.prefix_error,
+            "held_chunks": self.held_chunks,
         }

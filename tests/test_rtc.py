@@ -89,9 +89,9 @@ def test_prefix_weights_follow_the_schedule_and_ignore_padding():
     assert guidance["max_guidance_weight"] == 10.0
 
 
-def test_guided_chunk_keeps_the_committed_actions():
-    """With an identity denoiser the unguided chunk is the noise; guided, its first inference_delay
-    actions land near the leftover, and the hold weakens along the blend after them."""
+def identity_chunks():
+    """A policy sampling with :class:`IdentityDenoiser`, an observation, a noise and a leftover of 10
+    actions, and the chunk that noise gives unguided and guided (``inference_delay=3``)."""
     p = policy(n_obs_steps=1)
     p._unet_for_inference = lambda model, batch_size: IdentityDenoiser()
     obs = observation()
@@ -99,6 +99,13 @@ def test_guided_chunk_keeps_the_committed_actions():
     left = torch.linspace(-0.5, 0.5, 10)[:, None].expand(10, ACTION_DIM).contiguous()
     free = p.predict_action_chunk(obs, noise=noise, inference_delay=3, prev_chunk_left_over=None)
     guided = p.predict_action_chunk(obs, noise=noise, inference_delay=3, prev_chunk_left_over=left)
+    return p, obs, noise, left, free, guided
+
+
+def test_guided_chunk_keeps_the_committed_actions():
+    """With an identity denoiser the unguided chunk is the noise; guided, its first inference_delay
+    actions land near the leftover, and the hold weakens along the blend after them."""
+    p, obs, noise, left, free, guided = identity_chunks()
     error = (guided[0, :10] - left).abs().amax(dim=-1)  # (10,) per step
     free_error = (free[0, :10] - left).abs().amax(dim=-1)
     # This denoiser never removes noise, so the last steps' weak pull leaves a few hundredths; a model
@@ -117,13 +124,7 @@ def test_the_chunk_after_a_held_one_does_not_follow_its_leftover():
     """The engine's leftover is the policy's own actions; the arm held instead of executing a chunk whose
     observation failed, so the next chunk samples as if nothing were left over, and guidance returns
     with the chunk after that."""
-    p = policy(n_obs_steps=1)
-    p._unet_for_inference = lambda model, batch_size: IdentityDenoiser()
-    obs = observation()
-    noise = torch.randn(1, HORIZON, ACTION_DIM, generator=torch.Generator().manual_seed(0))
-    left = torch.linspace(-0.5, 0.5, 10)[:, None].expand(10, ACTION_DIM).contiguous()
-    free = p.predict_action_chunk(obs, noise=noise, inference_delay=3, prev_chunk_left_over=None)
-    guided = p.predict_action_chunk(obs, noise=noise, inference_delay=3, prev_chunk_left_over=left)
+    p, obs, noise, left, free, guided = identity_chunks()
     schedule = chunk_schedule(p.config.camera)
     schedule.holding = True  # the observation step flagged this chunk's observation: the arm holds
     held = p.predict_action_chunk(obs, noise=noise, inference_delay=3, prev_chunk_left_over=left)

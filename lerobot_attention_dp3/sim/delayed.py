@@ -82,12 +82,12 @@ class DelayedArmPolicy(SimulatedArmPolicy):
         self._commanded = False  # whether the arm has moved out of its start pose yet this episode
         self._executing_held = False  # whether the commands now executed are a hold (safety steps)
         self._chunk_start = False
-        # sync: the chunk's first action, held back until the delay has passed
-        self._held_back: tuple[np.ndarray, bool] | None = None  # ... and whether it is a hold
+        # sync: the chunk's first action, held back until the delay has passed, and whether it is a hold
+        self._held_back: tuple[np.ndarray, bool] | None = None
         self._wait = 0
-        # rtc: the engine's queue and the inference in flight (chunk, processed, ready tick, index before)
+        # rtc: the engine's queue and the inference in flight (chunk, processed, ready tick, index before,
+        # whether the safety steps held it)
         self._queue = ActionQueue(self.rtc_config)
-        # rtc: ... and whether the safety steps held that chunk
         self._in_flight: tuple[torch.Tensor, torch.Tensor, int, int, bool] | None = None
 
     def needs_observation(self, step: int) -> bool:

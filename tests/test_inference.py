@@ -493,7 +493,7 @@ def test_auto_precision_follows_the_unets_size_whatever_the_timing(large, monkey
     monkeypatch.setattr(cpu, "BF16_MIN_WEIGHT_BYTES", weight_bytes - 1 if large else weight_bytes)
     # Timed as if float32 were far faster: the precision is not a timing's outcome.
     timed = _timed_by_path(monkeypatch, lambda dtype, packing: 0.1 if dtype == torch.float32 else 1.0)
-    with caplog.at_level(logging.INFO, logger=cpu.__name__):
+    with caplog.at_level(logging.INFO, logger="lerobot_attention_dp3.inference"):
         unet = inference_unet(policy)
     chosen = torch.bfloat16 if large else torch.float32
     assert {p.dtype for p in unet.parameters()} == {chosen}

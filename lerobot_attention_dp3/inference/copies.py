@@ -149,6 +149,7 @@ class InferenceUnets:
             return self.paths[key]
         weight_bytes = sum(p.numel() * 4 for p in unet.parameters())  # as float32
         dtype, reason = inference_dtype(c.inference_dtype, device, c.fast_inference, weight_bytes)
+        logger.info("Inference precision (%s).", reason)
         # Inductor packs a compiled float32 graph's weights for MKL's GEMM on x86, whatever the CPU: time
         # it against the others once, so a CPU where it is slow says so.
         check_compiled = compiled and dtype == torch.float32 and "mkl" in PACKED_GEMMS.get(dtype, {})
@@ -158,9 +159,7 @@ class InferenceUnets:
             use_matmul_convs(copy_, None)
             sample, timestep, global_cond = self._example(
                 dtype, device, timesteps, batch_size, global_cond_dim)
-            fastest = choose_packing(
-                dtype, copy_, lambda: copy_(sample, timestep, global_cond=global_cond), reason=reason,
-            )
+            fastest = choose_packing(dtype, copy_, lambda: copy_(sample, timestep, global_cond=global_cond))
             if packing:
                 choice = (dtype, fastest)
             elif fastest not in (None, "mkl"):
@@ -171,8 +170,6 @@ class InferenceUnets:
                     describe_path(dtype, fastest),
                 )
             del copy_
-        else:
-            logger.info("Inference precision (%s).", reason)
         self.paths[key] = choice
         return choice
 

@@ -146,7 +146,6 @@ def choose_packing(
     unet: nn.Module,
     call: Callable[[], object],
     repeats: int = 3,
-    reason: str = "",
 ) -> str | None:
     """Time one call of ``unet`` (an inference copy in ``dtype`` whose convolutions are GEMM layers,
     called once by ``call`` on an example input) without pre-packed weights and with each pre-packed
@@ -155,8 +154,8 @@ def choose_packing(
 
     The fastest pre-packed GEMM is kept when :data:`MIN_PACKING_SPEEDUP` times faster than the plain
     product. One that raises (a CPU its kernels do not support) is skipped with a warning. Where no
-    layer is large enough to pack, nothing is timed. Logs every time, the choice and ``reason`` (why
-    this precision). Leaves ``unet``'s layers unpacked.
+    layer is large enough to pack, nothing is timed. Logs every time and the choice. Leaves ``unet``'s
+    layers unpacked.
     """
     layers = packable_layers(unet)
     if not layers:
@@ -177,9 +176,9 @@ def choose_packing(
     if best is not None and packed[best] * MIN_PACKING_SPEEDUP > timings[None]:
         best = None
     logger.info(
-        "CPU inference (%s; %s): one U-Net call takes %s; using %s. --policy.inference_dtype=float32 or "
+        "CPU inference (%s): one U-Net call takes %s; using %s. --policy.inference_dtype=float32 or "
         "bfloat16 fixes the precision, --policy.cpu_packed_weights=false turns packing off.",
-        platform.processor() or platform.machine(), reason,
+        platform.processor() or platform.machine(),
         ", ".join(f"{describe_path(dtype, p)} {s * 1e3:.1f} ms" for p, s in timings.items()),
         describe_path(dtype, best),
     )

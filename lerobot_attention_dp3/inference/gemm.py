@@ -57,10 +57,11 @@ PACKED_GEMMS: dict[torch.dtype, dict[str, PackedGemm]] = {}
 _ONEDNN = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_reorder_linear_weight")
 if torch.backends.mkl.is_available() and hasattr(torch.ops.mkl, "_mkl_reorder_linear_weight"):
     PACKED_GEMMS.setdefault(torch.float32, {})["mkl"] = PackedGemm(_mkl_pack, _mkl_product)
-if _ONEDNN:
-    PACKED_GEMMS.setdefault(torch.float32, {})["onednn"] = PackedGemm(_onednn_pack, _onednn_product)
-if _ONEDNN and getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)():
-    PACKED_GEMMS[torch.bfloat16] = {"onednn": PackedGemm(_onednn_pack, _onednn_product)}
+if _ONEDNN:  # one operator pair for both precisions: oneDNN dispatches on the weight's dtype
+    _ONEDNN_GEMM = PackedGemm(_onednn_pack, _onednn_product)
+    PACKED_GEMMS.setdefault(torch.float32, {})["onednn"] = _ONEDNN_GEMM
+    if getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)():
+        PACKED_GEMMS[torch.bfloat16] = {"onednn": _ONEDNN_GEMM}
 
 
 class GemmInference:

@@ -25,11 +25,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from bench_policy import read_bandwidth_gbs
+from bench_policy import force_packing, read_bandwidth_gbs
 from test_modeling import ACTION_DIM, batch, config
 
 from lerobot_attention_dp3 import DP3Config, DP3Policy
-from lerobot_attention_dp3.inference import PACKED_GEMMS, GemmInference, cpu
+from lerobot_attention_dp3.inference import PACKED_GEMMS, GemmInference
 
 GEMM_OPS = ("mkl::_mkl_linear", "mkldnn::_linear_pointwise", "aten::addmm", "aten::mm")
 
@@ -42,12 +42,11 @@ def main() -> None:
                         help="the pre-packed GEMM to use (auto: the one timed fastest on the first chunk)")
     parser.add_argument("--compile", action="store_true", help="profile a compile_model chunk, no replay")
     args = parser.parse_args()
-    if args.packing not in ("auto", "none"):  # the only candidate, and it wins the timing
+    if args.packing not in ("auto", "none"):
         dtype = getattr(torch, args.dtype)
         if args.packing not in PACKED_GEMMS.get(dtype, {}):
             parser.error(f"this torch has no {args.packing} {args.dtype} GEMM")
-        PACKED_GEMMS[dtype] = {args.packing: PACKED_GEMMS[dtype][args.packing]}
-        cpu.MIN_PACKING_SPEEDUP = 0.0
+        force_packing(dtype, args.packing)
     policy = DP3Policy(config(
         DP3Config, unet_preset="dp3", inference_dtype=args.dtype, num_points=1024, compile_model=args.compile,
         cpu_packed_weights=args.packing != "none",

@@ -2,9 +2,9 @@
 
 On CPU each precision runs with each pre-packed GEMM this torch has for it, forced on
 (``float32-mkl``, ``float32-onednn``, ``bfloat16-onednn``), and with a single copy of the weights
-(``-single``: ``cpu_packed_weights=false``), and ``auto`` runs the defaults (``inference_dtype=auto``,
-precision and packing chosen by timing on the first chunk): the lines at the end say which path it
-took and whether that was the fastest measured. ``--compile``
+(``-single``: ``cpu_packed_weights=false``), and ``auto`` runs the defaults (``inference_dtype=auto``:
+the precision by the CPU's bf16 units and the U-Net's size, the packing by timing on the first chunk):
+the lines at the end say which path it took and whether that was the fastest measured. ``--compile``
 adds both dtypes with ``compile_model`` (``float32-compiled``, ``bfloat16-compiled``); their first call,
 which compiles, is printed apart.
 
@@ -32,7 +32,11 @@ import time
 import numpy as np
 import torch
 
+from lerobot_attention_dp3.inference import cpu
 from lerobot_attention_dp3.inference.gemm import PACKED_GEMMS
+
+# Variant suffixes that name no pre-packed GEMM ("float32", "float32-single", "float32-compiled").
+NOT_A_GEMM = ("", "single", "compiled")
 
 
 def read_bandwidth_gbs(size_mb: int = 1024, repeats: int = 5) -> float:
@@ -44,6 +48,13 @@ def read_bandwidth_gbs(size_mb: int = 1024, repeats: int = 5) -> float:
         a.sum()
         best = min(best, time.perf_counter() - start)
     return a.numel() * 4 / best / 1e9
+
+
+def force_packing(dtype: torch.dtype, name: str) -> None:
+    """Make ``name`` the only pre-packed GEMM of ``dtype`` in this process, and let it win the first
+    chunk's timing whatever it measures: a forced path."""
+    PACKED_GEMMS[dtype] = {name: PACKED_GEMMS[dtype][name]}
+    cpu.MIN_PACKING_SPEEDUP = 0.0
 
 
 def peak_rss_mb() -> float:
@@ -65,14 +76,10 @@ def measure(policy_type: str, preset: str, variant: str, device: str, repeats: i
     cfg_cls, policy_cls = (
         (DP3Config, DP3Policy) if policy_type == "dp3" else (AttentionDP3Config, AttentionDP3Policy)
     )
-    from lerobot_attention_dp3.inference import cpu
-
     torch.manual_seed(0)
     dtype_name, _, path = variant.partition("-")
-    if path not in ("", "single", "compiled"):  # a pre-packed GEMM: the only one, and it wins the timing
-        dtype = getattr(torch, dtype_name)
-        PACKED_GEMMS[dtype] = {path: PACKED_GEMMS[dtype][path]}
-        cpu.MIN_PACKING_SPEEDUP = 0.0
+    if path not in NOT_A_GEMM:
+        force_packing(getattr(torch, dtype_name), path)
     policy = policy_cls(config(
         cfg_cls, unet_preset=preset, inference_dtype=dtype_name, num_points=1024, device=device,
         cpu_packed_weights=path != "single", compile_model=path == "compiled",
@@ -216,7 +223,7 @@ def main() -> None:
             for policy_type in ("dp3", "attention_dp3"):
                 for variant in variants:
                     dtype, _, path = variant.partition("-")
-                    if path in ("", "single", "compiled"):
+                    if path in NOT_A_GEMM:
                         continue
                     packed, single = runs[policy_type, variant], runs[policy_type, f"{dtype}-single"]
                     print(f"{preset}: {policy_type} {dtype} {path} pre-packed weights "

@@ -401,7 +401,7 @@ def test_auto_precision_is_bf16_for_large_unets_on_a_cpu_with_bf16_units(monkeyp
 
 
 def _timed_by_path(monkeypatch, seconds):
-    """Make choose_path's timing deterministic: a timed call "takes" ``seconds(dtype, packing)``, read off
+    """Make choose_packing's timing deterministic: a timed call "takes" ``seconds(dtype, packing)``, read off
     the GEMM convolutions it ran through. Returns the list of the (dtype, packing) paths timed."""
     timed, ran = [], []
     real_forward = MatmulConv1d.forward

@@ -8,8 +8,8 @@ and inside chunks, and under RTC how far a new chunk's first ``d`` actions stray
 
     MUJOCO_GL=egl python benchmarks/bench_rtc_sim.py --checkpoint OUT/checkpoints/last/pretrained_model \\
         [--delays 0 2 4 8] [--executions sync rtc] [--episodes 20] [--levels 0] [--n-action-steps 4] \\
-        [--execution-horizon 10] [--max-guidance-weight 10] [--queue-threshold Q] [--mask-dropout P]
-        [--out rtc_sim.json]
+        [--execution-horizon 10] [--max-guidance-weight 10] [--queue-threshold Q] [--mask-dropout P] \\
+        [--device cuda] [--out rtc_sim.json]
 
 ``--mask-dropout P`` empties the target mask in a share ``P`` of the segmentation calls (the
 evaluation's missed masks), so that some chunks are held: their count is printed under RTC.
@@ -49,6 +49,7 @@ def main() -> None:
         "as often as sync; LeRobot's 30 re-plans as soon as each chunk lands)",
     )
     parser.add_argument("--mask-dropout", type=float, default=0.0, help="probability of an empty target mask")
+    parser.add_argument("--device", default="cpu", help="the policy's device (the delays stay in ticks)")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args()
     # The RTC queue warns at every episode start that the first chunk's delay found nothing executed.
@@ -60,7 +61,7 @@ def main() -> None:
     for execution in args.executions:
         for delay in args.delays:
             runner = DelayedArmPolicy(
-                args.checkpoint, execution=execution, inference_delay=delay,
+                args.checkpoint, execution=execution, inference_delay=delay, device=args.device,
                 n_action_steps=args.n_action_steps, queue_threshold=threshold,
                 rtc_config=RTCConfig(execution_horizon=args.execution_horizon,
                                      max_guidance_weight=args.max_guidance_weight),
@@ -88,7 +89,7 @@ def main() -> None:
     meta = {
         "checkpoint": str(args.checkpoint), "max_guidance_weight": args.max_guidance_weight,
         "execution_horizon": args.execution_horizon, "queue_threshold": threshold,
-        "mask_dropout": args.mask_dropout,
+        "mask_dropout": args.mask_dropout, "device": args.device,
         "machine": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d"),
         "rows": rows,
     }

@@ -4,6 +4,7 @@
 
     python benchmarks/bench_segmentation.py                      # HSV + tiny models, CPU, 640x480
     python benchmarks/bench_segmentation.py --real-size          # + the real models' size, random weights
+    python benchmarks/bench_segmentation.py --real-size --device cuda --dtype bfloat16   # the same on a GPU
     python benchmarks/bench_segmentation.py --device cuda \\
         --detector IDEA-Research/grounding-dino-tiny --sam facebook/sam2.1-hiera-tiny --local-files-only
 
@@ -127,8 +128,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--detector", default=None, help="real Grounding DINO folder or Hub id")
     parser.add_argument("--sam", default=None, help="real SAM 2 folder or Hub id")
     parser.add_argument("--local-files-only", action="store_true")
-    parser.add_argument("--device", default="cpu", help="device of the real models (tiny ones run on CPU)")
-    parser.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16"])
+    parser.add_argument("--device", default="cpu",
+                        help="device of the real-size and real models (the tiny ones run on CPU)")
+    parser.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16"],
+                        help="autocast precision of the real-size and real models")
     parser.add_argument("--box-threshold", type=float, default=0.35, help="real models' box threshold")
     args = parser.parse_args(argv)
     if args.threads is not None:
@@ -152,13 +155,13 @@ def main(argv: list[str] | None = None) -> None:
     if args.real_size:
         with tempfile.TemporaryDirectory() as folder:
             detector, sam = save_real_size_grounded_sam2(folder)
-            real = GroundedSam2Segmenter(str(detector), str(sam), local_files_only=True, device="cpu",
-                                         box_threshold=0.0)
-            bench_grounded_sam2("grounded_sam2 (real size, random)", real, images, args)
+            real = GroundedSam2Segmenter(str(detector), str(sam), local_files_only=True, device=args.device,
+                                         dtype=args.dtype, box_threshold=0.0)
+            bench_grounded_sam2(f"grounded_sam2 (real size, random, {args.dtype})", real, images, args)
             height, width = images.shape[1:3]
             side = width / 8  # the test frames' red square
             boxes = [np.array([width / 2, height / 2, width / 2 + side, height / 2 + side])] * len(images)
-            report("  SAM 2 only, one box", "cpu", images,
+            report("  SAM 2 only, one box", str(real.device), images,
                    lambda: real.segment_boxes(images, boxes), args.calls, args.warmup)
 
     if args.detector and args.sam:

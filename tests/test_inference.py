@@ -503,26 +503,53 @@ def test_auto_precision_follows_the_unets_size_whatever_the_timing(large, monkey
     assert torch.isfinite(policy.predict_action_chunk(batch(), noise=noise)).all()
 
 
+@needs_cpp_compiler
 @pytest.mark.skipif("mkl" not in PACKED_GEMMS.get(torch.float32, {}), reason="no MKL float32 GEMM here")
-@pytest.mark.parametrize("fastest", ["mkl", "onednn"])
-def test_compile_model_says_when_mkls_float32_gemm_is_slow_here(fastest, monkeypatch, caplog):
-    """A compiled float32 graph runs MKL's GEMM (inductor's choice): the path is timed once, its packing
-    left to the compiler, and a CPU where another GEMM times faster gets a warning naming the fix."""
-    if fastest not in PACKED_GEMMS[torch.float32]:
-        pytest.skip(f"no {fastest} float32 GEMM here")
+@pytest.mark.parametrize("fastest", ["mkl", "copy"])
+def test_compiled_copy_runs_the_gemm_timed_fastest(fastest, monkeypatch):
+    """A compiled float32 copy runs its products on the GEMM the first chunk timed fastest: left to
+    inductor where that is inductor's own (MKL's), through packed_linear with the layers' packed weights
+    otherwise, each packed once."""
     monkeypatch.setattr(GemmInference, "PACK_MIN_WEIGHTS", 0)
-    timed = _timed_by_path(monkeypatch, lambda dtype, packing: 0.5 if packing == fastest else 1.0)
-    policy = DP3Policy(config(DP3Config, inference_dtype="float32", compile_model=True)).eval()
-    model = policy.model
-    with caplog.at_level(logging.INFO, logger="lerobot_attention_dp3.inference"):
-        path = policy._inference_unets.path(model.unet, model.sampling_timesteps(), 2, model.global_cond_dim)
-    assert path == (torch.float32, None)  # inductor packs the compiled copy's weights itself
-    assert (torch.float32, "mkl") in timed
-    warned = "compile_model: the compiled float32 U-Net runs MKL's pre-packed GEMM" in caplog.text
-    assert warned == (fastest != "mkl")
-    if warned:
-        assert "than float32 with oneDNN pre-packed weights" in caplog.text
-        assert "--policy.compile_model=false" in caplog.text
+    packs = []
+
+    def copying_pack(weight, rows):  # a "packed layout" that is a copy of the weight, counted
+        packs.append(weight.shape)
+        return weight.clone()
+
+    def product(rows, packed, weight, bias):
+        return torch.nn.functional.linear(rows, packed, bias)
+
+    gemms = {"mkl": PACKED_GEMMS[torch.float32]["mkl"], "copy": PackedGemm(copying_pack, product)}
+    monkeypatch.setitem(PACKED_GEMMS, torch.float32, gemms)
+    torch.manual_seed(0)
+    eager = DP3Policy(config(DP3Config, inference_dtype="float32", cpu_packed_weights=False)).eval()
+    compiled = DP3Policy(config(DP3Config, inference_dtype="float32", compile_model=True)).eval()
+    compiled.load_state_dict(eager.state_dict())
+    model = compiled.model
+    with pytest.MonkeyPatch.context() as timing:  # the timing's hooks stay out of the compiled graph
+        timed = _timed_by_path(timing, lambda dtype, packing: 0.5 if packing == fastest else 1.0)
+        unets = compiled._inference_unets
+        path = unets.path(model.unet, model.sampling_timesteps(), 2, model.global_cond_dim)
+    assert path == (torch.float32, fastest)
+    assert timed == [(torch.float32, None), (torch.float32, "mkl"), (torch.float32, "copy")]  # eagerly
+    noise = torch.randn(2, 16, ACTION_DIM)
+    expected = eager.predict_action_chunk(batch(), noise=noise)
+    assert torch.allclose(compiled.predict_action_chunk(batch(), noise=noise), expected, atol=1e-4)
+    assert list(compiled._inference_unets.paths.values()) == [(torch.float32, fastest)]  # not timed again
+    packs.clear()
+    with torch.profiler.profile() as trace:
+        chunk = compiled.predict_action_chunk(batch(), noise=noise)
+    assert torch.allclose(chunk, expected, atol=1e-4)
+    ops = {event.key for event in trace.key_averages()}
+    layers = [m for m in inference_unet(compiled).modules() if isinstance(m, GemmInference)]
+    if fastest == "mkl":
+        assert "mkl::_mkl_linear" in ops and "lerobot_attention_dp3::packed_linear" not in ops
+        assert all(m.packing is None and m._packed is None for m in layers)
+    else:
+        assert "lerobot_attention_dp3::packed_linear" in ops
+        assert layers and all(m.packing == "copy" and m._packed is not None for m in layers)
+        assert packs == []  # packed on the first chunk, not again
 
 
 def test_nothing_is_timed_with_one_path(monkeypatch):

@@ -14,9 +14,9 @@ import torch
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionConditionalResidualBlock1d
 from torch import Tensor, nn
 
-from .cpu import choose_packing, describe_path, inference_dtype
+from .cpu import choose_packing, inference_dtype
 from .film import FiLMEncoder, FiLMScheduledUnet
-from .gemm import PACKED_GEMMS, GemmInference, use_matmul_convs
+from .gemm import INDUCTOR_GEMMS, register_compiled_layers, use_matmul_convs
 
 logger = logging.getLogger(__name__)
 
@@ -52,11 +52,13 @@ def compile_for_inference(unet: nn.Module, example: tuple[Tensor, Tensor, Tensor
     """``unet``, an inference copy, with its forward compiled by ``torch.compile`` with frozen weights;
     compiled now on ``example`` ``(sample (B, horizon, A), timestep (B,), global_cond (B, D))``.
 
-    Inductor's ``freezing`` treats the weights as constants: it packs every matrix product's weight and
-    fuses the element-wise operations between them, which eager PyTorch runs one call at a time (about
-    17,000 per chunk at DP3's U-Net). The compiled graph computes the FiLM encoders itself and packs its
-    own weights, so a compiled copy gets no FiLM schedule and no eager packing. Freezing is switched on
-    around each call rather than through ``torch.compile(options=...)``, which in torch 2.11 compiles
+    Inductor's ``freezing`` treats the weights as constants: it fuses the element-wise operations between
+    the matrix products, which eager PyTorch runs one call at a time (about 17,000 per chunk at DP3's
+    U-Net), and packs the weights of the products it sees for its own GEMM (:data:`.gemm.INDUCTOR_GEMMS`).
+    The GEMM layers that ``unet`` packs for another (the one the first chunk timed fastest) stay theirs:
+    the graph calls them through :func:`.gemm.packed_linear`. The graph computes the FiLM encoders
+    itself, so a compiled copy gets no FiLM schedule. Freezing is switched on around each call rather
+    than through ``torch.compile(options=...)``, which in torch 2.11 compiles
     without it (plain ``addmm``); a call with a new batch size recompiles frozen too. Returns None,
     after a warning, where compiling fails (for example without a C++ compiler).
     """
@@ -68,8 +70,7 @@ def compile_for_inference(unet: nn.Module, example: tuple[Tensor, Tensor, Tensor
             and isinstance(module.cond_encoder, FiLMEncoder)
         ):
             module.cond_encoder = nn.Sequential(*module.cond_encoder)
-        elif isinstance(module, GemmInference):
-            module.packing = None
+    register_compiled_layers(unet)
     compiled = torch.compile(unet.forward, dynamic=False)
 
     def frozen_forward(*args, **kwargs):
@@ -141,34 +142,21 @@ class InferenceUnets:
         timed fastest on the first call (:func:`.cpu.choose_packing`), remembered."""
         c = self.config
         device = next(unet.parameters()).device
-        # A compiled copy packs its own weights (compile_for_inference): its packing is not timed.
-        compiled = c.compile_model and not self.compile_failed
-        packing = c.cpu_packed_weights and not compiled
-        key = (batch_size, device, c.inference_dtype, c.fast_inference, packing)
+        key = (batch_size, device, c.inference_dtype, c.fast_inference, c.cpu_packed_weights)
         if key in self.paths:
             return self.paths[key]
         weight_bytes = sum(p.numel() * 4 for p in unet.parameters())  # as float32
         dtype, reason = inference_dtype(c.inference_dtype, device, c.fast_inference, weight_bytes)
         logger.info("Inference precision (%s).", reason)
-        # Inductor packs a compiled float32 graph's weights for MKL's GEMM on x86, whatever the CPU: time
-        # it against the others once, so a CPU where it is slow says so.
-        check_compiled = compiled and dtype == torch.float32 and "mkl" in PACKED_GEMMS.get(dtype, {})
         choice = (dtype, None)
-        if device.type == "cpu" and c.fast_inference and (packing or check_compiled):
+        if device.type == "cpu" and c.fast_inference and c.cpu_packed_weights:
+            # Timed eagerly, also for a copy to compile: its graph calls the same GEMM.
             copy_ = inference_copy(unet, dtype)
             use_matmul_convs(copy_, None)
             sample, timestep, global_cond = self._example(
                 dtype, device, timesteps, batch_size, global_cond_dim)
-            fastest = choose_packing(dtype, copy_, lambda: copy_(sample, timestep, global_cond=global_cond))
-            if packing:
-                choice = (dtype, fastest)
-            elif fastest not in (None, "mkl"):
-                logger.warning(
-                    "compile_model: the compiled float32 U-Net runs MKL's pre-packed GEMM (inductor's choice "
-                    "on x86), which timed slower on this CPU than %s (above); sampling eagerly "
-                    "(--policy.compile_model=false) or in bfloat16 is faster here.",
-                    describe_path(dtype, fastest),
-                )
+            choice = (dtype, choose_packing(
+                dtype, copy_, lambda: copy_(sample, timestep, global_cond=global_cond)))
             del copy_
         self.paths[key] = choice
         return choice
@@ -192,7 +180,9 @@ class InferenceUnets:
             self._cached = None  # free the stale copy first
             fast = inference_copy(unet, dtype)
             if c.fast_inference:
-                use_matmul_convs(fast, packing)
+                # Inductor packs for its own GEMM itself (INDUCTOR_GEMMS); other GEMMs stay the layers'.
+                inductors = compile_unet and packing == INDUCTOR_GEMMS.get(dtype)
+                use_matmul_convs(fast, None if inductors else packing)
             if compile_unet:
                 example = self._example(dtype, device, timesteps, batch_size, global_cond_dim)
                 fast = compile_for_inference(fast, example)

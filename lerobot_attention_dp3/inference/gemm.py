@@ -7,11 +7,15 @@ float32 GEMM, x86 wheels), ``torch.ops.mkldnn._reorder_linear_weight``,
 float32 and bfloat16 GEMMs), and ``Tensor._version`` (to notice in-place weight updates). Each operator
 is looked up with ``hasattr`` when this module is imported; where one is missing (ARM, macOS, a torch
 that renamed it) :data:`PACKED_GEMMS` lacks that entry and the layers fall back to
-``nn.functional.linear``, which is the same product without the packed weight.
+``nn.functional.linear``, which is the same product without the packed weight. A compiled copy reaches
+the packed products through one operator of this package, :func:`packed_linear` (public
+``torch.library``), so inductor fuses the small operations around them and leaves the products to the
+GEMM the first chunk timed fastest.
 """
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -64,6 +68,14 @@ if _ONEDNN:  # one operator pair for both precisions: oneDNN dispatches on the w
         PACKED_GEMMS[torch.bfloat16] = {"onednn": _ONEDNN_GEMM}
 
 
+# The pre-packed GEMM that inductor's freezing packs a compiled graph's matrix products for on x86
+# (torch/_inductor/fx_passes/mkldnn_fusion.py): MKL's in float32 where torch has MKL, oneDNN's in bfloat16.
+# A compiled copy leaves its layers to inductor where that is the GEMM the first chunk timed fastest
+# (inductor fuses around its own products: 0.246 against 0.269 s a bf16 chunk through packed_linear at
+# DP3's U-Net on an AMD EPYC) and calls packed_linear otherwise.
+INDUCTOR_GEMMS = {torch.float32: "mkl", torch.bfloat16: "onednn"}
+
+
 class GemmInference:
     """Matrix product of the convolutions below, with a pre-packed weight for CPU inference.
 
@@ -82,12 +94,21 @@ class GemmInference:
     PACK_MIN_WEIGHTS = 2**20
     packing: str | None = None
     _packed: tuple[tuple, Tensor] | None = None
+    _compiled_id: int | None = None
 
     def _matmul(self, rows: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
         """``rows (M, K) @ weight (N, K)^T + bias``: ``(M, N)``."""
         gemm = PACKED_GEMMS.get(rows.dtype, {}).get(self.packing)
         if gemm is None or torch.is_grad_enabled() or weight.numel() < self.PACK_MIN_WEIGHTS:
             return nn.functional.linear(rows, weight, bias)
+        if torch.compiler.is_compiling():  # a copy that compile_for_inference registered
+            return packed_linear(rows, weight, bias, self._compiled_id)
+        return self.packed_product(rows, weight, bias)
+
+    def packed_product(self, rows: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        """``rows (M, K) @ weight (N, K)^T + bias`` ``(M, N)`` through the pre-packed GEMM ``packing`` of
+        ``rows``' dtype, packing ``weight`` (this layer's weight or a view of it) first where needed."""
+        gemm = PACKED_GEMMS[rows.dtype][self.packing]
         key = (rows.shape[0], rows.dtype, self.packing, self.weight.data_ptr(), self.weight._version)
         if self._packed is None or self._packed[0] != key:
             self._packed = None  # free the stale copy before packing a new one
@@ -97,6 +118,37 @@ class GemmInference:
     def __getstate__(self):
         state = super().__getstate__()
         return {**state, "_packed": None}
+
+
+# The GEMM layers of compiled copies, by the id their graphs call packed_linear with. A compiled graph
+# holds its layers (they are the copy's modules); an entry goes when its layer does.
+_COMPILED_LAYERS: weakref.WeakValueDictionary[int, GemmInference] = weakref.WeakValueDictionary()
+
+
+def register_compiled_layers(module: nn.Module) -> None:
+    """Give every :class:`GemmInference` layer below ``module`` the id that its compiled graph calls
+    :func:`packed_linear` with; call before compiling ``module``."""
+    for layer in module.modules():
+        if isinstance(layer, GemmInference):
+            layer._compiled_id = id(layer)
+            _COMPILED_LAYERS[id(layer)] = layer
+
+
+@torch.library.custom_op("lerobot_attention_dp3::packed_linear", mutates_args=())
+def packed_linear(rows: Tensor, weight: Tensor, bias: Tensor | None, layer: int) -> Tensor:
+    """``rows (M, K) @ weight (N, K)^T + bias`` ``(M, N)`` through the pre-packed GEMM of the
+    :class:`GemmInference` layer ``layer`` (:func:`register_compiled_layers`), which keeps the packed copy.
+
+    An operator rather than the call itself because inductor cannot trace a packed layout (oneDNN's is
+    opaque) and, left to itself, packs float32 weights for MKL's GEMM on every x86 CPU (2.8x slower than
+    oneDNN's on an AMD EPYC, BENCHMARKS.md); as an operator the product runs as the layer chose.
+    """
+    return _COMPILED_LAYERS[layer].packed_product(rows, weight, bias)
+
+
+@packed_linear.register_fake
+def _packed_linear_shape(rows: Tensor, weight: Tensor, bias: Tensor | None, layer: int) -> Tensor:
+    return rows.new_empty(rows.shape[0], weight.shape[0])
 
 
 class MatmulConv1d(GemmInference, nn.Conv1d):

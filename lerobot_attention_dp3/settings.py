@@ -286,7 +286,8 @@ class InferenceSettings:
         compile_model: torch.compile the U-Net that samples actions (default false; inductor with frozen
             weights). The first chunk compiles (35-60 s at DP3's U-Net on a 2-core CPU), again after a
             weight change or for a new batch size: meant for rollout, where ``lerobot-rollout
-            --use_torch_compile=true`` sets it. Needs a C++ compiler; without one it warns and runs
+            --use_torch_compile=true`` sets it. The compiled graph runs its matrix products on the GEMM
+            ``cpu_packed_weights`` timed fastest. Needs a C++ compiler; without one it warns and runs
             eagerly.
         rtc_config: real-time chunking (``lerobot-rollout --inference.type=rtc`` sets it from
             ``--inference.rtc.*``): how the sampler keeps the actions already committed to the arm (see

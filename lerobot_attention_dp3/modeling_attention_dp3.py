@@ -591,9 +591,9 @@ class DP3Policy(PreTrainedPolicy):
         return True
 
     # `lerobot-rollout --use_torch_compile=true` sets `compile_model` and also wraps this method in
-    # torch.compile. The compile that pays is the frozen U-Net's (see `_compile_for_inference`); tracing
-    # this method would only add graph breaks (the finiteness checks, the weight-keyed copy) and a second,
-    # longer compile, so the wrapper runs it as it is.
+    # torch.compile. The compile that pays is the frozen U-Net's (`inference.copies.compile_for_inference`);
+    # tracing this method would only add graph breaks (the finiteness checks, the weight-keyed copy) and a
+    # second, longer compile, so the wrapper runs it as it is.
     @torch.compiler.disable
     @torch.no_grad()
     def predict_action_chunk(

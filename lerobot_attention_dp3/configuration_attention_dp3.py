@@ -19,7 +19,7 @@ from typing import Any
 import draccus
 from huggingface_hub.constants import CONFIG_NAME
 from lerobot.configs import NormalizationMode, PreTrainedConfig
-from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
+from lerobot.optim import DiffuserSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from .augmentation import FieldAugmentation
@@ -35,6 +35,7 @@ from .settings import (
     RolloutSafetySettings,
     group_values,
 )
+from .training import FusedAdamWConfig
 
 logger = logging.getLogger(__name__)
 
@@ -133,7 +134,8 @@ class DP3Config(
 
     Training (DP3):
         optimizer_lr, optimizer_betas, optimizer_eps, optimizer_weight_decay: AdamW (default 1e-4,
-            (0.95, 0.999), 1e-8, 1e-6); optimizer_grad_clip_norm: gradient norm clip (default 10).
+            (0.95, 0.999), 1e-8, 1e-6), with torch's fused step (:class:`.training.FusedAdamWConfig`);
+            optimizer_grad_clip_norm: gradient norm clip (default 10).
         scheduler_name, scheduler_warmup_steps: diffusers' learning-rate schedule (default cosine,
             500 warm-up steps).
         use_ema: sample with an exponential moving average of the weights (default true).
@@ -344,8 +346,8 @@ class DP3Config(
     def reward_delta_indices(self) -> None:
         return None
 
-    def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(
+    def get_optimizer_preset(self) -> FusedAdamWConfig:
+        return FusedAdamWConfig(
             lr=self.optimizer_lr,
             betas=self.optimizer_betas,
             eps=self.optimizer_eps,

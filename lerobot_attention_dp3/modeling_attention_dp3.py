@@ -50,6 +50,7 @@ from .perception.calibration import CameraCalibration
 from .perception.geometry import FIELD_CHANNELS
 from .perception.segmentation import DEFAULT_DETECTOR, DEFAULT_SAM
 from .settings import GATED_FIELD_ENCODERS
+from .training import matmul_convolutions
 
 logger = logging.getLogger(__name__)
 
@@ -441,7 +442,8 @@ class DP3Model(nn.Module):
             device=trajectory.device,
         )
         noisy = self.noise_scheduler.add_noise(trajectory, noise, timesteps)
-        prediction = self.unet(noisy, timesteps, global_cond=global_cond)
+        with matmul_convolutions(self.unet, noisy):
+            prediction = self.unet(noisy, timesteps, global_cond=global_cond)
         target = trajectory if self.config.prediction_type == "sample" else noise
         if not self.config.do_mask_loss_for_padding:
             return nn.functional.mse_loss(prediction, target)

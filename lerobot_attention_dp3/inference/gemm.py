@@ -1,5 +1,8 @@
 """Convolutions as matrix products, with pre-packed weights, for CPU inference.
 
+The two products themselves, :func:`conv1d_as_matmul` and :func:`conv_transpose1d_as_matmul`, also
+run the large convolutions of a CPU training step (:mod:`lerobot_attention_dp3.training`).
+
 Private torch operators used here (checked with torch 2.7-2.11, the versions ``pyproject.toml``
 allows): ``torch.ops.mkl._mkl_reorder_linear_weight`` and ``torch.ops.mkl._mkl_linear`` (MKL's packed
 float32 GEMM, x86 wheels), ``torch.ops.mkldnn._reorder_linear_weight``,
@@ -158,7 +161,7 @@ class MatmulConv1d(GemmInference, nn.Conv1d):
     DP3's shapes (batch 1, 4-16 time steps, up to 2048 x 2048 x 5 kernels: 2.5 s per 10-step chunk of the
     default U-Net on this project's CPU, against 0.45 s through the GEMM, which uses the CPU's bf16
     matrix units), and a GEMM can use a pre-packed weight (see :class:`GemmInference`). Results match
-    ``nn.Conv1d``.
+    ``nn.Conv1d`` (the computation is :func:`conv1d_as_matmul`'s).
     """
 
     def forward(self, x: Tensor) -> Tensor:
@@ -169,12 +172,8 @@ class MatmulConv1d(GemmInference, nn.Conv1d):
             or self.padding_mode != "zeros"
         ):
             return super().forward(x)
-        (k,), (stride,), (pad,) = self.kernel_size, self.stride, self.padding
-        columns = nn.functional.pad(x, (pad, pad)).unfold(2, k, stride)  # (B, C, L_out, k)
-        length = columns.shape[2]
-        columns = columns.permute(0, 2, 1, 3).reshape(x.shape[0] * length, -1)  # (B * L_out, C * k)
-        out = self._matmul(columns, self.weight.reshape(self.out_channels, -1), self.bias)
-        return out.reshape(x.shape[0], length, self.out_channels).transpose(1, 2)
+        (stride,), (pad,) = self.stride, self.padding
+        return conv1d_as_matmul(x, self.weight, self.bias, stride, pad, self._matmul)
 
 
 class MatmulConvTranspose1d(GemmInference, nn.ConvTranspose1d):
@@ -182,24 +181,55 @@ class MatmulConvTranspose1d(GemmInference, nn.ConvTranspose1d):
 
     Written here for the same reason as :class:`MatmulConv1d`: PyTorch's CPU transposed convolution
     (``slow_conv_transpose2d``) reads the U-Net's 1024 x 1024 x 4 up-sampling kernels at about 4 GB/s.
-    Every input step ``s`` contributes ``x[:, s] @ W`` (``C_out x k`` values) to output steps
-    ``s * stride - padding + 0..k-1``; ``fold`` sums those overlapping contributions.
+    The computation is :func:`conv_transpose1d_as_matmul`'s.
     """
 
     def forward(self, x: Tensor, output_size: list[int] | None = None) -> Tensor:
         if (x.device.type != "cpu" or output_size is not None or self.groups != 1 or self.dilation != (1,)
                 or self.padding_mode != "zeros"):
             return super().forward(x, output_size)
-        (k,), (stride,), (pad,), (extra,) = self.kernel_size, self.stride, self.padding, self.output_padding
-        batch, _, length = x.shape
-        rows = x.transpose(1, 2).reshape(batch * length, self.in_channels)  # (B * L, C_in)
-        weight = self.weight.reshape(self.in_channels, self.out_channels * k).t()  # (C_out * k, C_in)
-        contributions = self._matmul(rows, weight, None).reshape(batch, length, -1).transpose(1, 2)
-        full = (length - 1) * stride + k
-        # (B, C_out, 1, .)
-        out = nn.functional.fold(contributions, (1, full + extra), (1, k), stride=(1, stride))
-        out = out[:, :, 0, pad : full + extra - pad]
-        return out + self.bias[:, None] if self.bias is not None else out
+        (stride,), (pad,), (extra,) = self.stride, self.padding, self.output_padding
+        return conv_transpose1d_as_matmul(x, self.weight, self.bias, stride, pad, extra, self._matmul)
+
+
+def conv1d_as_matmul(
+    x: Tensor, weight: Tensor, bias: Tensor | None, stride: int, padding: int,
+    matmul: Callable[[Tensor, Tensor, Tensor | None], Tensor] = nn.functional.linear,
+) -> Tensor:
+    """``nn.functional.conv1d`` (zero padding, no dilation, one group) as unfold + one matrix product.
+
+    ``x`` ``(B, C_in, L)``, ``weight`` ``(C_out, C_in, k)``, ``bias`` ``(C_out,)`` or None; ``matmul(rows
+    (M, K), weight (N, K), bias) -> (M, N)`` is the product (``nn.functional.linear``, or a layer's
+    pre-packed one). Returns ``(B, C_out, L_out)``, differentiable when ``matmul`` is.
+    """
+    out_channels, _, k = weight.shape
+    columns = nn.functional.pad(x, (padding, padding)).unfold(2, k, stride)  # (B, C_in, L_out, k)
+    length = columns.shape[2]
+    columns = columns.permute(0, 2, 1, 3).reshape(x.shape[0] * length, -1)  # (B * L_out, C_in * k)
+    out = matmul(columns, weight.reshape(out_channels, -1), bias)
+    return out.reshape(x.shape[0], length, out_channels).transpose(1, 2)
+
+
+def conv_transpose1d_as_matmul(
+    x: Tensor, weight: Tensor, bias: Tensor | None, stride: int, padding: int, output_padding: int,
+    matmul: Callable[[Tensor, Tensor, Tensor | None], Tensor] = nn.functional.linear,
+) -> Tensor:
+    """``nn.functional.conv_transpose1d`` (no dilation, one group) as one matrix product + ``fold``.
+
+    ``x`` ``(B, C_in, L)``, ``weight`` ``(C_in, C_out, k)``, ``bias`` ``(C_out,)`` or None, ``matmul`` as
+    in :func:`conv1d_as_matmul`. Every input step ``s`` contributes ``x[:, s] @ W`` (``C_out x k``
+    values) to output steps ``s * stride - padding + 0..k-1``; ``fold`` sums those overlapping
+    contributions. Returns ``(B, C_out, (L - 1) * stride - 2 * padding + k + output_padding)``.
+    """
+    in_channels, out_channels, k = weight.shape
+    batch, _, length = x.shape
+    rows = x.transpose(1, 2).reshape(batch * length, in_channels)  # (B * L, C_in)
+    contributions = matmul(rows, weight.reshape(in_channels, out_channels * k).t(), None)
+    contributions = contributions.reshape(batch, length, -1).transpose(1, 2)  # (B, C_out * k, L)
+    full = (length - 1) * stride + k
+    out = nn.functional.fold(contributions, (1, full + output_padding), (1, k), stride=(1, stride))
+    out = out[:, :, 0, padding : full + output_padding - padding]  # (B, C_out, L_out)
+    return out + bias[:, None] if bias is not None else out
 
 
 def use_matmul_convs(module: nn.Module, packing: str | None) -> None:

@@ -53,8 +53,9 @@ def test_matmul_convolutions_give_pytorchs_outputs_and_gradients():
     assert out.shape == matmul_out.shape == (3, 8, 16)
     assert torch.allclose(out, matmul_out, atol=1e-5)
     assert all(torch.allclose(a, b, rtol=1e-4, atol=1e-5) for a, b in zip(grads, matmul_grads, strict=True))
-    # The matrix-product path ran: no convolution node in the autograd graph.
+    # PyTorch's path has convolution nodes; under the mode none of the three layers left one.
     assert type(out.grad_fn).__name__ == "ConvolutionBackward0"
+    assert "ConvolutionBackward0" not in _autograd_nodes(matmul_out)
     with MatmulConvolutions(min_weights=0):
         y = module[0](x.requires_grad_())
     assert type(y.grad_fn).__name__ != "ConvolutionBackward0"

@@ -18,15 +18,14 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-outputs/gpu_figures}
 shift || true
+all_stages=(segmentation latency rtc checks preprocess train)
 stages=("$@")
-[ ${#stages[@]} -eq 0 ] && stages=(segmentation latency rtc checks preprocess train)
+[ ${#stages[@]} -eq 0 ] && stages=("${all_stages[@]}")
 for stage in "${stages[@]}"; do
-  case $stage in
-    segmentation | latency | rtc | checks | preprocess | train) ;;
-    *)
-      echo "unknown stage $stage: use segmentation, latency, rtc, checks, preprocess or train" >&2
-      exit 2 ;;
-  esac
+  if [[ " ${all_stages[*]} " != *" $stage "* ]]; then
+    echo "unknown stage $stage: use one of ${all_stages[*]}" >&2
+    exit 2
+  fi
 done
 mkdir -p "$out"
 python=${PYTHON:-python}

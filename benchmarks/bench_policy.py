@@ -9,7 +9,8 @@ adds both dtypes with ``compile_model`` (``float32-compiled``, ``bfloat16-compil
 which compiles, is printed apart.
 
 Each configuration runs in its own subprocess (clean peak-memory figures). For each it prints the median
-latency of a chunk-producing ``select_action`` call (batch 1, preprocessed observation, 10 DDIM steps),
+latency of a chunk-producing ``select_action`` call (batch 1, preprocessed observation, 10 DDIM steps,
+under ``torch.inference_mode()`` as LeRobot's sync rollout calls it),
 the fastest such call (less exposed to a shared machine's bursts of noise) and the process's peak
 resident memory. On CPU each run also measures the memory read bandwidth right after its chunks, and
 for DP3's U-Net every path is set against the floor its own run's bandwidth implies (fp32 weights
@@ -88,19 +89,20 @@ def measure(policy_type: str, preset: str, variant: str, device: str, repeats: i
     obs = {k: v[:1, -1].to(device) for k, v in batch(b=1).items() if k != "action"}
     noise = torch.randn(1, 16, ACTION_DIM, generator=torch.Generator().manual_seed(1)).to(device)
     times = []
-    for i in range(repeats + 1):
-        policy.reset()
-        if device == "cuda":
-            torch.cuda.synchronize()
-        start = time.perf_counter()
-        action = policy.select_action(obs, noise=noise)
-        if device == "cuda":
-            torch.cuda.synchronize()
-        if i:
-            times.append(time.perf_counter() - start)
-        else:
-            first = time.perf_counter() - start
-    chunk = policy.predict_action_chunk(obs, noise=noise).cpu()
+    with torch.inference_mode():  # as LeRobot's sync rollout engine calls the policy
+        for i in range(repeats + 1):
+            policy.reset()
+            if device == "cuda":
+                torch.cuda.synchronize()
+            start = time.perf_counter()
+            action = policy.select_action(obs, noise=noise)
+            if device == "cuda":
+                torch.cuda.synchronize()
+            if i:
+                times.append(time.perf_counter() - start)
+            else:
+                first = time.perf_counter() - start
+        chunk = policy.predict_action_chunk(obs, noise=noise).cpu()
     peak = peak_rss_mb()
     if device == "cuda":
         peak = torch.cuda.max_memory_allocated() / 2**20

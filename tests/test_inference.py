@@ -170,8 +170,11 @@ def test_packed_weights_follow_weight_updates_and_stay_out_of_copies(dtype, pack
     torch.autograd.grad(fast(x).sum(), x)
 
 
+@pytest.mark.parametrize("caller", [torch.no_grad, torch.inference_mode])
 @pytest.mark.parametrize(("dtype", "packing"), packed_gemms())
-def test_packed_and_unpacked_policies_give_the_same_actions(dtype, packing, monkeypatch):
+def test_packed_and_unpacked_policies_give_the_same_actions(dtype, packing, caller, monkeypatch, caplog):
+    """Also under torch.inference_mode(), as LeRobot's sync rollout and the simulated evaluation call the
+    policy: a bf16 copy cast there once had no version counter, so its packed GEMM failed and was dropped."""
     monkeypatch.setattr(GemmInference, "PACK_MIN_WEIGHTS", 0)  # pack the tiny preset's layers too
     monkeypatch.setattr(cpu, "MIN_PACKING_SPEEDUP", 0.0)  # the packed path wins whatever the timing says
     monkeypatch.setitem(PACKED_GEMMS, dtype, {packing: PACKED_GEMMS[dtype][packing]})  # the one to test
@@ -181,8 +184,10 @@ def test_packed_and_unpacked_policies_give_the_same_actions(dtype, packing, monk
     plain = DP3Policy(config(DP3Config, inference_dtype=name, cpu_packed_weights=False)).eval()
     plain.load_state_dict(packed.state_dict())
     noise = torch.randn(2, 16, ACTION_DIM)
-    a = packed.predict_action_chunk(batch(), noise=noise)
-    b = plain.predict_action_chunk(batch(), noise=noise)
+    with caller(), caplog.at_level(logging.WARNING, logger=cpu.__name__):
+        a = packed.predict_action_chunk(batch(), noise=noise)
+        b = plain.predict_action_chunk(batch(), noise=noise)
+    assert "fails on this CPU" not in caplog.text
 
     def layers(policy):
         return [m for m in inference_unet(policy).modules() if isinstance(m, GemmInference)]

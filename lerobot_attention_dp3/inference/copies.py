@@ -38,9 +38,15 @@ def inference_copy(unet: nn.Module, dtype: torch.dtype) -> nn.Module:
     if dtype == torch.float32:
         memo = {id(t): t for t in tensors}
     else:
-        # Deep-copy with every float tensor already cast, so no second float32 copy is ever made.
-        memo = {id(t): t.detach().to(dtype) if t.is_floating_point() else t.detach().clone() for t in tensors}
-        memo.update({id(p): nn.Parameter(memo[id(p)], requires_grad=False) for p in unet.parameters()})
+        # Deep-copy with every float tensor already cast, so no second float32 copy is ever made. The
+        # casts run outside inference mode: LeRobot's sync rollout and the simulated evaluation call the
+        # policy under torch.inference_mode(), whose tensors have no version counter, and the packed
+        # GEMM's copy is keyed on the weight's (gemm.GemmInference.packed_product).
+        with torch.inference_mode(False), torch.no_grad():
+            memo = {
+                id(t): t.detach().to(dtype) if t.is_floating_point() else t.detach().clone() for t in tensors
+            }
+            memo.update({id(p): nn.Parameter(memo[id(p)], requires_grad=False) for p in unet.parameters()})
     copied = copy.deepcopy(unet, memo).eval()
     if dtype != torch.float32:
         # LeRobot's sinusoidal step embedding always returns float32: cast it for the layers below.

@@ -197,6 +197,18 @@ def test_packed_and_unpacked_policies_give_the_same_actions(dtype, packing, call
     assert torch.allclose(a, b, atol=1e-4 if dtype == torch.float32 else 0.02)
 
 
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_a_policy_built_under_inference_mode_is_refused_with_the_fix(dtype):
+    with torch.inference_mode():
+        policy = DP3Policy(config(DP3Config, inference_dtype=dtype)).eval()
+        with pytest.raises(RuntimeError, match=r"build or load the policy outside inference mode"):
+            policy.predict_action_chunk(batch())
+    # Built outside and called inside, as LeRobot's sync rollout does, it samples.
+    policy = DP3Policy(config(DP3Config, inference_dtype=dtype)).eval()
+    with torch.inference_mode():
+        assert torch.isfinite(policy.predict_action_chunk(batch())).all()
+
+
 def test_bf16_unet_holds_no_float32_weights():
     policy = AttentionDP3Policy(config(inference_dtype="bfloat16")).eval()
     unet = inference_unet(policy)

@@ -175,6 +175,12 @@ class InferenceUnets:
         """The module to sample a batch of ``batch_size`` with, called as ``unet`` is (``global_cond``
         ``(B, global_cond_dim)``), over one run's ``timesteps`` (see :class:`~.film.FiLMScheduledUnet`)."""
         c = self.config
+        if any(p.is_inference() for p in unet.parameters()):
+            raise RuntimeError(
+                "The policy's weights were made under torch.inference_mode(), which gives tensors no version "
+                "counter, so its sampling copy could not notice a weight update: build or load the policy "
+                "outside inference mode (calling it inside is fine)."
+            )
         device = next(unet.parameters()).device
         compile_unet = c.compile_model and not self.compile_failed
         dtype, packing = self.path(unet, timesteps, batch_size, global_cond_dim)

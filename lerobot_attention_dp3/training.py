@@ -117,10 +117,9 @@ def _conv_args(func, args: tuple, kwargs: dict) -> dict | None:
 def matmul_convolutions(unet: nn.Module, x: Tensor) -> contextlib.AbstractContextManager:
     """:class:`MatmulConvolutions` for a training forward of ``unet`` on ``x``'s device, where it has a
     convolution that large (CPU only); a context that does nothing otherwise."""
-    large = any(
+    if x.device.type == "cpu" and torch.is_grad_enabled() and any(
         isinstance(m, (nn.Conv1d, nn.ConvTranspose1d)) and m.weight.numel() >= MATMUL_CONV_MIN_WEIGHTS
         for m in unet.modules()
-    )
-    if x.device.type == "cpu" and torch.is_grad_enabled() and large:
+    ):
         return MatmulConvolutions(MATMUL_CONV_MIN_WEIGHTS)
     return contextlib.nullcontext()

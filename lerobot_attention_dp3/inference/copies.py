@@ -42,7 +42,7 @@ def inference_copy(unet: nn.Module, dtype: torch.dtype) -> nn.Module:
         # casts run outside inference mode: LeRobot's sync rollout and the simulated evaluation call the
         # policy under torch.inference_mode(), whose tensors have no version counter, and the packed
         # GEMM's copy is keyed on the weight's (gemm.GemmInference.packed_product).
-        with torch.inference_mode(False), torch.no_grad():
+        with torch.inference_mode(False):
             memo = {
                 id(t): t.detach().to(dtype) if t.is_floating_point() else t.detach().clone() for t in tensors
             }
